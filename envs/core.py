@@ -1,0 +1,142 @@
+"""The environment contract shared by every task in `envs/`.
+
+An environment is a plain Python object with static attributes (sizes, names) and two pure,
+jit/vmap-able functions:
+
+    state = env.reset(key)             # EnvState of one environment (no batch axis)
+    state = env.step(state, actions)   # auto-resets inside when the episode ends
+
+Agents are an array axis, never a dict: `N = env.num_agents`.
+
+Continuous tasks (MaMuJoCo): `actions` is `[N, env.action_size]` float32; agent i uses its
+first `env.action_sizes[i]` entries, the rest are ignored.
+Discrete tasks (combat grid): `actions` is `[N]` int32 in `[0, env.num_actions)`, and
+`state.avail_actions` `[N, num_actions]` says which are allowed.
+
+Auto-reset: when a step ends an episode (`terminated | truncated`), the returned state already
+holds the first observation of the next episode in `obs`/`global_state`, while
+`final_obs`/`final_global_state` hold the observation the step actually reached (the s_{t+1}
+needed to bootstrap through a truncation, or to compute `Q(s_t,a_t) - gamma V(s_{t+1})`).
+When the step does not end an episode, `final_obs == obs`.
+
+Episode bookkeeping lives in `metrics` (scalars per environment):
+    episode_return   dense team return of the current episode, this step included
+    episode_length   steps of the current episode, this step included
+On a step with `done`, these are the finished episode's totals; the next step starts from 0.
+Tasks may add their own metrics (e.g. `won`, `nan_reset`).
+
+`features` `[env.num_features]` are interpretable per-episode features (for preference judges),
+valid at the step that ends an episode; `env.feature_names` names each entry.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Protocol, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment. Shapes are for a single env; vmap adds a leading batch axis.
+
+    Attributes:
+      obs: `[N, obs_size]` per-agent observations (padded, with agent id; see the task docs).
+      global_state: `[state_size]` centralised state for the critic.
+      reward: `[]` team reward of the step that produced this state (dense or sparse, per the
+        env's `reward` option).
+      terminated: `[]` bool, the episode ended in a terminal state (no bootstrapping).
+      truncated: `[]` bool, the episode hit its time limit (bootstrap from `final_obs`).
+      final_obs: `[N, obs_size]` observation reached by this step, before any auto-reset.
+      final_global_state: `[state_size]` likewise for the global state.
+      avail_actions: `[N, num_actions]` bool for discrete tasks; `[N, action_size]` all-True for
+        continuous tasks.
+      features: `[num_features]` interpretable episode features (valid when done).
+      metrics: dict of `[]` scalars; see the module docstring.
+      internal: task-specific physics / game state (treat as opaque).
+      key: PRNG key carried for resets and stochastic dynamics.
+    """
+
+    obs: jax.Array
+    global_state: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array
+    final_global_state: jax.Array
+    avail_actions: jax.Array
+    features: jax.Array
+    metrics: Dict[str, jax.Array]
+    internal: Any
+    key: jax.Array
+
+    @property
+    def done(self) -> jax.Array:
+        """`[]` bool: the step that produced this state ended an episode."""
+        return jnp.logical_or(self.terminated, self.truncated)
+
+
+class Env(Protocol):
+    """What the trainer relies on. Every task in `envs/` provides these attributes."""
+
+    name: str
+    num_agents: int
+    obs_size: int
+    obs_sizes: Tuple[int, ...]
+    state_size: int
+    episode_length: int
+    discrete: bool
+    action_size: int          # continuous: padded width of an action row; discrete: 1
+    action_sizes: Tuple[int, ...]
+    num_actions: int          # discrete: number of actions; continuous: equals action_size
+    num_features: int
+    feature_names: Tuple[str, ...]
+
+    def reset(self, key: jax.Array) -> EnvState: ...
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState: ...
+
+
+def agent_ids(num_agents: int) -> jax.Array:
+    """`[N, N]` one-hot agent ids, appended to padded observations."""
+    return jnp.eye(num_agents, dtype=jnp.float32)
+
+
+def pad_rows(rows: Sequence[jax.Array], width: int) -> jax.Array:
+    """Stack 1-D arrays of different lengths into `[len(rows), width]`, zero padded."""
+    return jnp.stack([jnp.pad(r, (0, width - r.shape[0])) for r in rows])
+
+
+def update_episode_metrics(
+    prev: EnvState, dense_reward: jax.Array, done: jax.Array
+) -> Dict[str, jax.Array]:
+    """Running episode return/length: restart from 0 after the previous step ended an episode.
+
+    Args:
+      prev: the state the step started from.
+      dense_reward: `[]` dense team reward of this step.
+      done: `[]` bool, this step ends the episode (unused here, kept for symmetry).
+    Returns:
+      dict with `episode_return`, `episode_length` (`[]` each).
+    """
+    del done
+    restart = prev.done
+    ret = jnp.where(restart, 0.0, prev.metrics["episode_return"]) + dense_reward
+    length = jnp.where(restart, 0, prev.metrics["episode_length"]) + 1
+    return {"episode_return": ret, "episode_length": length}
+
+
+def select_tree(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """`jnp.where(pred, a, b)` leaf by leaf over two pytrees of the same structure."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+class UnknownNameError(ValueError):
+    """Raised for an unknown task, scenario or partition name; the message lists valid ones."""
+
+
+def unknown_name(kind: str, name: str, valid: Sequence[str]) -> UnknownNameError:
+    return UnknownNameError(
+        f"unknown {kind} {name!r}; valid {kind}s are: {', '.join(sorted(valid))}"
+    )
