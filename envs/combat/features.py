@@ -1,0 +1,66 @@
+"""Layout of the combat grid's interpretable episode features (`EnvState.features`).
+
+These are the inputs of the preference judges (the paper's Appendix B.2 prompt: remaining health
+of each ally and enemy, deaths on both sides, episode length). The layout is a flat float32
+vector so that it can sit in the trainer's episode ring buffer; this module is the one place that
+knows where each field lives. Works on numpy and jax arrays alike, with any leading batch axes.
+
+Layout for `n` allies and `m` enemies (`F = 3n + 3m + 4`):
+
+    ally_type[n]     index into RACE_UNITS[race] (float, e.g. 0., 1., 2.)
+    ally_health[n]   remaining health / max health, in [0, 1]
+    ally_shield[n]   remaining shield / max shield, in [0, 1] (0 for units without shields)
+    enemy_type[m]    likewise for enemies
+    enemy_health[m]
+    enemy_shield[m]
+    ally_deaths      number of dead allies
+    enemy_deaths     number of dead enemies
+    steps            episode length in env steps
+    won              1.0 if every enemy died, else 0.0
+"""
+from __future__ import annotations
+
+from typing import Dict, Tuple
+
+# Unit types per race, in the order their type index uses (SMACv2 `sc2_gen_*.yaml` unit mixes).
+RACE_UNITS: Dict[str, Tuple[str, ...]] = {
+    "protoss": ("stalker", "zealot", "colossus"),
+    "terran": ("marine", "marauder", "medivac"),
+    "zerg": ("zergling", "hydralisk", "baneling"),
+}
+
+_PER_UNIT = ("type", "health", "shield")
+_SCALARS = ("ally_deaths", "enemy_deaths", "steps", "won")
+
+
+def num_features(n_allies: int, n_enemies: int) -> int:
+    """Length F of the feature vector."""
+    return len(_PER_UNIT) * (n_allies + n_enemies) + len(_SCALARS)
+
+
+def feature_names(n_allies: int, n_enemies: int) -> Tuple[str, ...]:
+    """Name of every entry, e.g. `ally_health_3`, `enemy_type_0`, `won`."""
+    names = []
+    for side, count in (("ally", n_allies), ("enemy", n_enemies)):
+        for field in _PER_UNIT:
+            names += [f"{side}_{field}_{j}" for j in range(count)]
+    return tuple(names) + _SCALARS
+
+
+def unpack(features, n_allies: int, n_enemies: int) -> Dict[str, object]:
+    """Split `[..., F]` features into named fields (`[..., n]`, `[..., m]` or `[...]`)."""
+    if features.shape[-1] != num_features(n_allies, n_enemies):
+        raise ValueError(
+            f"features have {features.shape[-1]} entries, expected "
+            f"{num_features(n_allies, n_enemies)} for {n_allies} allies and {n_enemies} enemies"
+        )
+    out: Dict[str, object] = {}
+    start = 0
+    for side, count in (("ally", n_allies), ("enemy", n_enemies)):
+        for field in _PER_UNIT:
+            out[f"{side}_{field}"] = features[..., start:start + count]
+            start += count
+    for field in _SCALARS:
+        out[field] = features[..., start]
+        start += 1
+    return out
