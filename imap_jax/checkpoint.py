@@ -1,0 +1,99 @@
+"""Checkpoints with orbax: atomic writes, the last K kept, resume from a run directory.
+
+A checkpoint holds the whole carried training state (a pytree of arrays: parameters, optimiser
+states, env states, buffers, keys) plus small JSON metadata (iteration, config), so that a
+killed run continues exactly where it stopped. Orbax writes each step into a temporary
+directory and renames it when complete, so a run killed mid-write leaves the previous
+checkpoint intact.
+
+    ckpt = Checkpointer(run_dir / "checkpoints", keep=3)
+    ckpt.save(iteration, state, meta={"config": config.to_dict()})
+    state, meta = ckpt.restore_latest(like=state)   # None if there is none
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Dict, Optional, Tuple
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+META_NAME = "meta.json"
+
+
+class Checkpointer:
+    """Saves and restores a pytree of arrays every few iterations, keeping the newest `keep`."""
+
+    def __init__(self, directory: os.PathLike, keep: int = 3):
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1 checkpoints, got {keep}")
+        self.directory = Path(directory).absolute()
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep, create=True, enable_async_checkpointing=False
+            ),
+        )
+
+    def save(self, step: int, state: Any, meta: Optional[Dict[str, Any]] = None) -> None:
+        """Write `state` (a pytree of arrays) and JSON-serialisable `meta` as checkpoint `step`."""
+        host_state = jax.device_get(state)
+        self._manager.save(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host_state),
+                meta=ocp.args.JsonSave(dict(meta or {}, step=int(step))),
+            ),
+        )
+        self._manager.wait_until_finished()
+
+    def steps(self) -> Tuple[int, ...]:
+        """Checkpointed steps on disk, oldest first."""
+        return tuple(sorted(self._manager.all_steps()))
+
+    def latest_step(self) -> Optional[int]:
+        return self._manager.latest_step()
+
+    def restore(self, step: int, like: Any) -> Tuple[Any, Dict[str, Any]]:
+        """Restore checkpoint `step` into the structure, shapes and dtypes of `like`."""
+        abstract = jax.tree_util.tree_map(
+            lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), jax.device_get(like)
+        )
+        out = self._manager.restore(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
+        return out["state"], dict(out["meta"])
+
+    def restore_latest(self, like: Any) -> Optional[Tuple[Any, Dict[str, Any]]]:
+        """The newest checkpoint as `(state, meta)`, or None when the directory has none."""
+        step = self.latest_step()
+        if step is None:
+            return None
+        return self.restore(step, like)
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def write_json_atomic(path: os.PathLike, obj: Any) -> None:
+    """Write JSON to `path` through a temporary file and a rename (never a half-written file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_jsonable))
+    os.replace(tmp, path)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"cannot write {type(x).__name__} as JSON")
