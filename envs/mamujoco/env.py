@@ -1,0 +1,237 @@
+"""Multi-agent MJX MuJoCo environment (the `EnvState` contract of `envs/core.py`).
+
+One env step = `frame_skip` calls of `mjx.step` on the Gymnasium model, then reward, termination,
+observations (one static gather from a small physics feature vector) and an auto-reset that
+selects between the stepped state and a freshly drawn reset state with `jnp.where`.
+
+The physics state carried between steps is only `qpos`, `qvel` and the solver warm start
+`qacc_warmstart`; everything else in `mjx.Data` is recomputed by `mjx.step`.
+"""
+from __future__ import annotations
+
+import os
+from typing import Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs.core import EnvState, agent_ids, select_tree, unknown_name, update_episode_metrics
+from envs.mamujoco.partitions import action_slots, agent_slots, padded_index, slot_index
+from envs.mamujoco.tasks import Task
+
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+
+# physics presets: (solver iterations, line-search iterations); None keeps the XML's settings.
+PHYSICS_PRESETS: Dict[str, Tuple[int, int] | None] = {
+    "faithful": None,
+    "fast": (4, 8),
+    "fastest": (1, 4),
+}
+DEFAULT_PHYSICS = "fast"
+REWARD_MODES = ("dense", "sparse")
+
+
+@struct.dataclass
+class PhysicsState:
+    """What an env carries between steps (shapes for one env).
+
+    Attributes:
+      qpos: `[nq]`; qvel: `[nv]`; warmstart: `[nv]` the solver's warm start (`qacc_warmstart`).
+      qpos_start: `[nq]` qpos at the start of the episode (for the displacement feature).
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    warmstart: jax.Array
+    qpos_start: jax.Array
+
+
+def load_model(task: Task, physics: str) -> mujoco.MjModel:
+    """The task's MuJoCo model with the solver settings of a physics preset."""
+    if physics not in PHYSICS_PRESETS:
+        raise unknown_name("physics preset", physics, PHYSICS_PRESETS)
+    model = mujoco.MjModel.from_xml_path(os.path.join(ASSETS, task.xml))
+    preset = PHYSICS_PRESETS[physics]
+    if preset is not None:
+        model.opt.iterations, model.opt.ls_iterations = preset
+    return model
+
+
+class MaMuJoCoEnv:
+    """A MaMuJoCo task on MJX. Build with `envs.mamujoco.make(name, **overrides)`.
+
+    Static attributes follow `envs.core.Env`; in addition `model` (MjModel), `mjx_model`,
+    `partition`, `agent_obsk`, `reward_mode`, `physics`, `dt`.
+    """
+
+    discrete = False
+
+    def __init__(self, name: str, task: Task, partition: str, agent_obsk: int = 1,
+                 reward: str = "dense", physics: str = DEFAULT_PHYSICS,
+                 episode_length: int | None = None):
+        if reward not in REWARD_MODES:
+            raise unknown_name("reward mode", reward, REWARD_MODES)
+        if partition not in task.graph.partitions:
+            raise unknown_name(f"{task.scenario} partition", partition, task.graph.partitions)
+        if agent_obsk < 0:
+            raise ValueError(f"agent_obsk must be >= 0, got {agent_obsk}")
+        self.name, self.task, self.partition = name, task, partition
+        self.agent_obsk, self.reward_mode, self.physics = int(agent_obsk), reward, physics
+        self.episode_length = int(episode_length or task.episode_length)
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+
+        self.model = load_model(task, physics)
+        self.mjx_model = mjx.put_model(self.model)
+        self.dt = float(self.model.opt.timestep * task.frame_skip)
+        self._data0 = mjx.make_data(self.mjx_model).replace(time=jnp.zeros((), jnp.float32))
+        self._qpos0 = jnp.asarray(self.model.qpos0, jnp.float32)
+        self._qvel0 = jnp.zeros((self.model.nv,), jnp.float32)
+        self._check_bodies()
+
+        agents = task.graph.partitions[partition]
+        self.num_agents = len(agents)
+        self.action_sizes = tuple(len(a) for a in agents)
+        self.action_size = max(self.action_sizes)
+        self.num_actions = self.action_size
+        owners = action_slots(agents)
+        if len(owners) != self.model.nu:
+            raise ValueError(f"{name}: partition drives {len(owners)} of {self.model.nu} actuators")
+        # ctrl[j] = actions.reshape(-1)[_act_index[j]]
+        self._act_index = np.asarray([i * self.action_size + j for i, j in owners], np.int32)
+        self._ctrl_low = jnp.asarray(self.model.actuator_ctrlrange[:, 0], jnp.float32)
+        self._ctrl_high = jnp.asarray(self.model.actuator_ctrlrange[:, 1], jnp.float32)
+
+        sizes = jax.eval_shape(lambda d: task.blocks(self.mjx_model, d), self._data0)
+        offsets, start = {}, 0
+        for block in task.block_names:
+            offsets[block] = (start, sizes[block].shape[0])
+            start += sizes[block].shape[0]
+        self._zero_slot = start  # a trailing 0 in the feature vector, for padding
+        rows = [slot_index(agent_slots(task.graph, a, self.agent_obsk), offsets) for a in agents]
+        self.obs_sizes = tuple(len(r) for r in rows)
+        self._obs_index = padded_index(rows, max(self.obs_sizes), self._zero_slot)
+        self.obs_size = max(self.obs_sizes) + self.num_agents
+        self._global_index = slot_index(task.global_slots, offsets)
+        self.state_size = len(self._global_index)
+        self.feature_names = ("episode_return", "episode_length", task.progress_name)
+        self.num_features = len(self.feature_names)
+
+    def _check_bodies(self):
+        if self.task.scenario == "Reacher":
+            from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY
+            ids = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "fingertip"),
+                   mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "target"))
+            assert ids == (REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY), ids
+
+    def __repr__(self):
+        return (f"MaMuJoCoEnv({self.name!r}, agents={self.num_agents}, obs_sizes={self.obs_sizes},"
+                f" physics={self.physics!r}, reward={self.reward_mode!r}, k={self.agent_obsk})")
+
+    # ------------------------------------------------------------------ observations
+    def _features(self, d: mjx.Data) -> jax.Array:
+        """`[F + 1]` concatenated physics feature blocks and a trailing zero."""
+        blocks = self.task.blocks(self.mjx_model, d)
+        parts = [blocks[b].astype(jnp.float32) for b in self.task.block_names]
+        return jnp.concatenate(parts + [jnp.zeros((1,), jnp.float32)])
+
+    def _observe(self, d: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+        """`(obs [N, obs_size], global_state [state_size])` of the physics data `d`."""
+        f = self._features(d)
+        obs = jnp.concatenate([f[self._obs_index], agent_ids(self.num_agents)], axis=1)
+        return obs, f[self._global_index]
+
+    def observe_qpos_qvel(self, qpos: jax.Array, qvel: jax.Array) -> Tuple[jax.Array, jax.Array]:
+        """Observations of a physical state (forward kinematics where the task needs it)."""
+        d = self._data0.replace(qpos=qpos.astype(jnp.float32), qvel=qvel.astype(jnp.float32))
+        if self.task.needs_kinematics:
+            d = mjx.kinematics(self.mjx_model, d)
+        return self._observe(d)
+
+    # ------------------------------------------------------------------ physics
+    def actions_to_ctrl(self, actions: jax.Array) -> jax.Array:
+        """`[N, action_size]` agent actions -> `[nu]` clipped single-agent controls."""
+        flat = actions.astype(jnp.float32).reshape(-1)[self._act_index]
+        return jnp.clip(flat, self._ctrl_low, self._ctrl_high)
+
+    def physics_step(self, phys: PhysicsState, ctrl: jax.Array) -> mjx.Data:
+        """`frame_skip` MJX steps from `phys` under `ctrl`; returns the final `mjx.Data`."""
+        d = self._data0.replace(qpos=phys.qpos, qvel=phys.qvel, qacc_warmstart=phys.warmstart,
+                                ctrl=ctrl)
+
+        def substep(d, _):
+            d = mjx.step(self.mjx_model, d)
+            return d.replace(time=d.time.astype(jnp.float32)), None
+
+        d, _ = jax.lax.scan(substep, d, None, length=self.task.frame_skip)
+        return d
+
+    # ------------------------------------------------------------------ episodes
+    def _start(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
+        qpos, qvel = qpos.astype(jnp.float32), qvel.astype(jnp.float32)
+        obs, gstate = self.observe_qpos_qvel(qpos, qvel)
+        phys = PhysicsState(qpos=qpos, qvel=qvel, warmstart=jnp.zeros_like(qvel), qpos_start=qpos)
+        false = jnp.zeros((), bool)
+        return EnvState(
+            obs=obs, global_state=gstate, reward=jnp.zeros((), jnp.float32),
+            terminated=false, truncated=false, final_obs=obs, final_global_state=gstate,
+            avail_actions=jnp.ones((self.num_agents, self.action_size), bool),
+            features=jnp.zeros((self.num_features,), jnp.float32),
+            metrics={"episode_return": jnp.zeros((), jnp.float32),
+                     "episode_length": jnp.zeros((), jnp.int32),
+                     "nan_reset": jnp.zeros((), jnp.float32)},
+            internal=phys, key=key)
+
+    def reset(self, key: jax.Array) -> EnvState:
+        """A new episode with Gymnasium's reset noise."""
+        key, sub = jax.random.split(key)
+        qpos, qvel = self.task.sample_reset(sub, self._qpos0, self._qvel0)
+        return self._start(key, qpos, qvel)
+
+    def reset_to(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
+        """A new episode from the physical state (`qpos [nq]`, `qvel [nv]`)."""
+        return self._start(key, jnp.asarray(qpos), jnp.asarray(qvel))
+
+    def step(self, state: EnvState, actions: jax.Array) -> EnvState:
+        """One env step for `actions [N, action_size]`, auto-resetting when the episode ends."""
+        phys = state.internal
+        ctrl = self.actions_to_ctrl(actions)
+        d = self.physics_step(phys, ctrl)
+        dense, unhealthy = self.task.reward(phys.qpos, d, ctrl, self.dt)
+        obs, gstate = self._observe(d)
+
+        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        finite = finite & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(dense)
+        nan = ~finite
+        # a blown-up step ends the episode: no reward, and the last finite observation
+        dense = jnp.where(nan, 0.0, dense).astype(jnp.float32)
+        obs = jnp.where(nan, state.obs, obs)
+        gstate = jnp.where(nan, state.global_state, gstate)
+        terminated = unhealthy | nan
+
+        metrics = update_episode_metrics(state, dense, terminated)
+        truncated = metrics["episode_length"] >= self.episode_length
+        done = terminated | truncated
+        progress = jnp.where(nan, 0.0, self.task.progress(phys.qpos_start, d))
+        features = jnp.stack([metrics["episode_return"],
+                              metrics["episode_length"].astype(jnp.float32),
+                              progress.astype(jnp.float32)])
+        reward = dense if self.reward_mode == "dense" else jnp.where(
+            done, metrics["episode_return"], 0.0)
+        metrics["nan_reset"] = nan.astype(jnp.float32)
+
+        key, sub = jax.random.split(state.key)
+        fresh = self.reset(sub)
+        stepped = PhysicsState(qpos=d.qpos, qvel=d.qvel, warmstart=d.qacc_warmstart,
+                               qpos_start=phys.qpos_start)
+        internal = select_tree(done, fresh.internal, stepped)
+        return EnvState(
+            obs=jnp.where(done, fresh.obs, obs),
+            global_state=jnp.where(done, fresh.global_state, gstate),
+            reward=reward.astype(jnp.float32), terminated=terminated, truncated=truncated,
+            final_obs=obs, final_global_state=gstate, avail_actions=state.avail_actions,
+            features=features, metrics=metrics, internal=internal, key=key)
