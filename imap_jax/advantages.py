@@ -1,0 +1,89 @@
+"""Advantages: global GAE on R_t for the centralised critic, local GAE on delta_i for each actor.
+
+Notation per step t of a rollout `[T, E]`: critic values `V_t = V(s_t)`, `V'_t = V(s_{t+1})`
+(s_{t+1} = the state the step reached, so a truncated step bootstraps from `final_obs`),
+`d_t = terminated_t` (stops bootstrapping), `e_t = terminated_t | truncated_t` (stops the GAE
+recursion: step t+1 belongs to another episode).
+
+    global delta   D_t = R_t + gamma (1 - d_t) V'_t - V_t
+    GAE            A_t = D_t + gamma lambda (1 - e_t) A_{t+1}      (A_T = 0 past the rollout)
+
+Local deltas (with the linear mixer, R_t = sum_i w_i r_{i,t} + c_t, c_t = w (1 - gamma (1 - d_t))):
+
+    exact (default)  delta_i = r_i + (gamma (1 - d_t) V'_t - V_t) / (n w_i)
+    paper (literal)  delta_i = r_i + (gamma / w_i) ((1 - d_t) V'_t - V_t)
+
+Exact form: sum_i w_i delta_i = sum_i w_i r_i + gamma (1 - d_t) V'_t - V_t = D_t - c_t, and GAE
+is linear, so A_t = sum_i w_i A_{i,t} + C_t with C_t = c_t + gamma lambda (1 - e_t) C_{t+1}: the
+paper's `(1 - gamma) w` constant becomes a geometric sum to the end of the episode (or rollout),
+which does not depend on the actions. The paper's literal form gives
+sum_i w_i delta_i = sum_i w_i r_i + n gamma V'_t - n gamma V_t, which is D_t - c_t only if
+`n gamma = 1`, so Proposition 4.2 does not hold for it in general (tests show both).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def gae(delta: jax.Array, episode_end: jax.Array, gamma: float, lam: float) -> jax.Array:
+    """Reverse-scan GAE. `delta [T, ...]`, `episode_end [T, ...]` (bool) -> `A [T, ...]`."""
+    decay = gamma * lam * (1.0 - episode_end.astype(delta.dtype))
+
+    def back(carry, xs):
+        d, k = xs
+        carry = d + k * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(delta[0]), (delta, decay), reverse=True)
+    return adv
+
+
+def global_delta(reward, value, next_value, terminated, gamma: float):
+    """`D_t = R_t + gamma (1 - d_t) V'_t - V_t`. All `[T, E]`."""
+    return reward + gamma * (1.0 - terminated.astype(reward.dtype)) * next_value - value
+
+
+def local_delta(local_reward, weights, value, next_value, terminated, gamma: float, mode: str):
+    """Per-agent deltas. `local_reward, weights [T, E, N]`; `value, next_value, terminated [T, E]`.
+
+    mode 'exact': `r_i + (gamma (1-d) V' - V) / (n w_i)`;
+    mode 'paper': `r_i + (gamma / w_i) ((1-d) V' - V)` (the paper's formula as written).
+    """
+    n = local_reward.shape[-1]
+    not_term = 1.0 - terminated.astype(local_reward.dtype)
+    if mode == "exact":
+        shared = (gamma * not_term * next_value - value)[..., None]
+        return local_reward + shared / (n * weights)
+    if mode == "paper":
+        shared = (not_term * next_value - value)[..., None]
+        return local_reward + gamma * shared / weights
+    raise ValueError(f"local delta mode must be 'exact' or 'paper', got {mode!r}")
+
+
+def dual_advantages(rewards, value, next_value, terminated, truncated, gamma: float, lam: float,
+                    mode: str):
+    """Global and local GAE streams.
+
+    Args:
+      rewards: `RewardOut` with `global_reward [T, E]`, `local_reward`, `weights [T, E, N]`
+        (local fields may be None: then only the global stream is returned).
+      value, next_value: `[T, E]` critic values of s_t and s_{t+1} (denormalised).
+      terminated, truncated: `[T, E]` bool.
+    Returns:
+      `(A_tot [T, E], A_local [T, E, N] or None, returns [T, E] = A_tot + V_t)`.
+    """
+    episode_end = jnp.logical_or(terminated, truncated)
+    delta = global_delta(rewards.global_reward, value, next_value, terminated, gamma)
+    adv = gae(delta, episode_end, gamma, lam)
+    local = None
+    if rewards.local_reward is not None:
+        d_local = local_delta(rewards.local_reward, rewards.weights, value, next_value, terminated,
+                              gamma, mode)
+        local = gae(d_local, episode_end[..., None], gamma, lam)
+    return adv, local, adv + value
+
+
+def residual_gae(residual, terminated, truncated, gamma: float, lam: float):
+    """`C_t = c_t + gamma lambda (1 - e_t) C_{t+1}`: the mixer-bias term of Prop. 4.2. `[T, E]`."""
+    return gae(residual, jnp.logical_or(terminated, truncated), gamma, lam)

@@ -1,0 +1,230 @@
+"""One frozen, validated run configuration; `KEY=value` overrides from the command line.
+
+    cfg = parse_overrides(["ENV=halfcheetah", "ALGO=imap", "SEEDS=5"])   # -> Config
+    cfg.num_iterations, cfg.batch_size, cfg.num_minibatches               # derived, computed once
+
+Fields left at `None` take the paper's defaults for the env family (Appendix C, Table
+"Key hyperparameters"): MaMuJoCo lr 3e-4, minibatch 512, MLP 2x256; the combat grid lr 5e-4,
+minibatch 256, hidden 128. Every check runs in `__post_init__`, before anything is compiled,
+and fails with one sentence that says what to change. Keys prefixed `ENV_` are passed to
+`envs.make` (e.g. `ENV_PHYSICS=fast` -> `envs.make(name, physics="fast")`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Sequence, Tuple
+
+import envs
+
+COMBAT_FAMILY = "envs.combat"
+ENV_PREFIX = "env_"
+
+# Appendix C: per-family defaults for fields left at None.
+FAMILY_DEFAULTS: Dict[str, Dict[str, Any]] = {
+    "continuous": {"lr": 3e-4, "minibatch_size": 512, "hidden": 256},
+    "combat": {"lr": 5e-4, "minibatch_size": 256, "hidden": 128},
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot run; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every knob of a run. CLI keys are the field names in any case (`TOTAL_STEPS=1e6`)."""
+
+    # what to run
+    env: str = "halfcheetah"
+    algo: str = "imap"
+    seeds: int = 1
+    seed: int = 0
+    total_steps: int = 10_000_000
+    env_options: Tuple[Tuple[str, Any], ...] = ()
+    # rollout
+    num_envs: int = 64
+    rollout_len: int = 128
+    # PPO (Appendix C)
+    lr: Optional[float] = None
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    value_clip: float = 0.2
+    ent_coef: float = 0.01
+    value_coef: float = 1.0
+    epochs: int = 10
+    minibatch_size: Optional[int] = None
+    max_grad_norm: float = 10.0
+    adv_norm: bool = True
+    value_norm: bool = True
+    # networks
+    actor: str = "mlp"
+    hidden: Optional[int] = None
+    share_params: bool = True
+    log_std_init: float = -0.5
+    # IPL reward model
+    rm_lr: float = 3e-4
+    rm_hidden: int = 256
+    rm_steps: int = 4
+    rm_pairs: int = 8
+    beta: float = 2.0
+    chi2_coef: float = 0.5
+    ev_clip: float = 7.0
+    mixer: str = "linear"
+    mixer_eps: float = 0.01
+    local_delta: str = "exact"
+    buffer_episodes: Optional[int] = None
+    tape_len: Optional[int] = None
+    # preferences
+    judge: str = "rule"
+    ties: str = "drop"
+    split_update: bool = False
+    # host loop
+    chunk_iters: int = 10
+    out_dir: str = "runs"
+
+    # derived (computed once in __post_init__)
+    family: str = field(init=False, default="")
+    batch_size: int = field(init=False, default=0)
+    num_minibatches: int = field(init=False, default=0)
+    num_iterations: int = field(init=False, default=0)
+
+    def __post_init__(self):
+        try:
+            canonical = envs.resolve(self.env)
+        except envs.UnknownNameError as err:
+            raise ConfigError(f"ENV={self.env} is unknown: {err}") from None
+        family = "combat" if envs.family_of(canonical) == COMBAT_FAMILY else "continuous"
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
+        set_("env", canonical)
+        set_("family", family)
+        for key, value in FAMILY_DEFAULTS[family].items():
+            if getattr(self, key) is None:
+                set_(key, value)
+        set_("batch_size", self.num_envs * self.rollout_len)
+        self._validate()
+        set_("num_minibatches", self.batch_size // self.minibatch_size)
+        set_("num_iterations", self.total_steps // self.batch_size)
+
+    def _validate(self) -> None:
+        from imap_jax import algorithms, preferences  # registries; imported late (cycle-free)
+
+        def need(ok: bool, message: str):
+            if not ok:
+                raise ConfigError(message)
+
+        need(self.algo in algorithms.VARIANTS,
+             f"ALGO={self.algo} is unknown; choose one of {', '.join(sorted(algorithms.VARIANTS))}.")
+        need(self.judge in preferences.judge_names(),
+             f"JUDGE={self.judge} is unknown; choose one of {', '.join(preferences.judge_names())}.")
+        for key in ("seeds", "num_envs", "rollout_len", "epochs", "minibatch_size", "hidden",
+                    "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters"):
+            need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
+        for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip"):
+            need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
+        for key in ("ent_coef", "value_coef", "chi2_coef", "value_clip"):
+            need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
+        need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
+        need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")
+        need(self.batch_size % self.minibatch_size == 0,
+             f"MINIBATCH_SIZE={self.minibatch_size} does not divide the batch "
+             f"NUM_ENVS*ROLLOUT_LEN={self.batch_size}; pick a divisor of {self.batch_size}.")
+        need(self.total_steps >= self.batch_size,
+             f"TOTAL_STEPS={self.total_steps} is below one iteration ({self.batch_size} steps); "
+             f"raise it or lower NUM_ENVS*ROLLOUT_LEN.")
+        need(self.actor in ("mlp", "gru"), f"ACTOR={self.actor} is unknown; choose mlp or gru.")
+        need(self.actor == "mlp",
+             "ACTOR=gru is not implemented yet (recurrent PPO needs sequence minibatches); use ACTOR=mlp.")
+        need(self.mixer in ("linear", "hyper"), f"MIXER={self.mixer} is unknown; choose linear or hyper.")
+        need(self.local_delta in ("exact", "paper"),
+             f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
+        need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
+        for size_key in ("buffer_episodes", "tape_len"):
+            value = getattr(self, size_key)
+            need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")
+
+    # -- helpers -----------------------------------------------------------------------------
+    @property
+    def env_kwargs(self) -> Dict[str, Any]:
+        """Keyword overrides for `envs.make` (from `ENV_*` keys)."""
+        return dict(self.env_options)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-serialisable view (for run directories and checkpoint metadata)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["env_options"] = dict(self.env_options)
+        return out
+
+    def replace(self, **changes) -> "Config":
+        """A new validated Config with some fields changed."""
+        init_fields = {f.name for f in dataclasses.fields(self) if f.init}
+        current = {k: getattr(self, k) for k in init_fields}
+        return Config(**{**current, **changes})
+
+
+def _convert(text: str, default: Any, name: str) -> Any:
+    """Parse `text` into the type of the field `name` (whose default is `default`)."""
+    hints = {f.name: f.type for f in dataclasses.fields(Config)}
+    hint = str(hints[name])
+    lowered = text.strip().lower()
+    if lowered in ("none", "null", "") and "Optional" in hint:
+        return None
+    if "bool" in hint:
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{name.upper()}={text} is not a boolean; use true or false.")
+    try:
+        if "int" in hint:
+            number = float(text)  # accepts 1e6
+            if number != int(number):
+                raise ValueError
+            return int(number)
+        if "float" in hint:
+            return float(text)
+    except ValueError:
+        raise ConfigError(f"{name.upper()}={text} is not a number; give e.g. {name.upper()}={default}.") from None
+    return text.strip()
+
+
+def _env_value(text: str) -> Any:
+    """ENV_* values: numbers and booleans parsed, everything else a string."""
+    lowered = text.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_overrides(args: Sequence[str], base: Optional[Config] = None) -> Config:
+    """Build a Config from `KEY=value` strings (case-insensitive keys).
+
+    Raises ConfigError for a malformed argument, an unknown key, or an invalid value.
+    """
+    init_fields = {f.name: f for f in dataclasses.fields(Config) if f.init}
+    defaults = Config.__dataclass_fields__
+    changes: Dict[str, Any] = {}
+    env_options = dict(base.env_options) if base is not None else {}
+    for arg in args:
+        if "=" not in arg:
+            raise ConfigError(f"argument {arg!r} is not KEY=value; write e.g. ENV=halfcheetah.")
+        key, value = arg.split("=", 1)
+        name = key.strip().lower()
+        if name.startswith(ENV_PREFIX) and name != "env_options":
+            env_options[name[len(ENV_PREFIX):]] = _env_value(value)
+            continue
+        if name not in init_fields or name == "env_options":
+            close = sorted(k.upper() for k in init_fields if k[:3] == name[:3])
+            hint = f" (did you mean {', '.join(close)}?)" if close else ""
+            raise ConfigError(f"{key.upper()} is not a config key{hint}; see docs/trainer.md for the list.")
+        changes[name] = _convert(value, defaults[name].default, name)
+    changes["env_options"] = tuple(sorted(env_options.items()))
+    if base is not None:
+        return base.replace(**changes)
+    return Config(**changes)

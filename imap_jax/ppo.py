@@ -1,0 +1,161 @@
+"""PPO update: per-agent clipped surrogate on each agent's advantage stream, entropy bonus,
+advantage normalisation, clipped value loss with running value normalisation, grad-norm clip,
+`epochs x minibatches` scans.
+
+Actor loss (the paper's Eq. for L_actor / L^dual_actor, minimised):
+
+    L_pi = -mean_t sum_i [min(rho_i A_i, clip(rho_i, 1-eps, 1+eps) A_i) + ent_coef H_i]
+
+with `A_i = A_tot` for every agent (global stream) or `A_i = A^loc_i` (local stream).
+Critic loss (normalised space, MAPPO): `0.5 mean max((V - R)^2, (V_clip - R)^2)`.
+"""
+from __future__ import annotations
+
+from typing import Callable, Dict, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+ADV_EPS = 1e-8
+VAR_EPS = 1e-5
+
+
+class ValueNorm(NamedTuple):
+    """Running mean / variance of value targets (all batches so far)."""
+
+    mean: jax.Array   # []
+    var: jax.Array    # []
+    count: jax.Array  # []
+
+
+def value_norm_init() -> ValueNorm:
+    return ValueNorm(jnp.zeros(()), jnp.ones(()), jnp.zeros(()))
+
+
+def value_norm_update(vn: ValueNorm, x: jax.Array) -> ValueNorm:
+    """Merge the batch `x [...]` into the running statistics (parallel Welford)."""
+    n = jnp.asarray(x.size, jnp.float32)
+    mean_b, var_b = jnp.mean(x), jnp.var(x)
+    total = vn.count + n
+    delta = mean_b - vn.mean
+    mean = vn.mean + delta * n / total
+    m2 = vn.var * vn.count + var_b * n + delta ** 2 * vn.count * n / total
+    return ValueNorm(mean, m2 / total, total)
+
+
+def normalize(vn: ValueNorm, x):
+    return (x - vn.mean) / jnp.sqrt(vn.var + VAR_EPS)
+
+
+def denormalize(vn: ValueNorm, x):
+    return x * jnp.sqrt(vn.var + VAR_EPS) + vn.mean
+
+
+def normalize_advantages(adv: jax.Array) -> jax.Array:
+    """Zero mean, unit std over the whole batch (every axis)."""
+    return (adv - jnp.mean(adv)) / (jnp.std(adv) + ADV_EPS)
+
+
+class PPOBatch(NamedTuple):
+    """Flattened training samples `[B, ...]` (B = T * E)."""
+
+    obs: jax.Array           # [B, N, O]
+    avail: jax.Array         # [B, N, K]
+    action: jax.Array        # [B, N, A] | [B, N]
+    log_prob: jax.Array      # [B, N]
+    advantage: jax.Array     # [B, N] (global stream broadcast over agents)
+    global_state: jax.Array  # [B, S]
+    value_old: jax.Array     # [B] normalised critic output at collection
+    target: jax.Array        # [B] normalised return target
+    q_minus_v: jax.Array     # [B] Q_tot - V_tot (AWBC losses; zeros where unused)
+
+
+def clipped_surrogate(log_prob, log_prob_old, advantage, clip_eps: float):
+    """Per-sample, per-agent PPO objective (to maximise). All `[..., N]`."""
+    ratio = jnp.exp(log_prob - log_prob_old)
+    clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+    return jnp.minimum(ratio * advantage, clipped * advantage), ratio
+
+
+def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, config):
+    """`-mean_t sum_i (surrogate_i + ent_coef H_i)`; returns `(loss, metrics)`."""
+    surr, ratio = clipped_surrogate(log_prob, batch.log_prob, batch.advantage, config.clip_eps)
+    loss = -jnp.mean(jnp.sum(surr + config.ent_coef * entropy, axis=-1))
+    log_ratio = log_prob - batch.log_prob
+    metrics = {
+        "ppo/actor_loss": loss,
+        "ppo/entropy": jnp.mean(entropy),
+        "ppo/approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
+        "ppo/clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
+    }
+    return loss, metrics
+
+
+# policy losses by name: `loss(log_prob [B, N], entropy [B, N], batch, config) -> (loss, metrics)`.
+# An advantage-weighted BC loss ("awbc", Online-IPL) reads `batch.q_minus_v` and registers here.
+POLICY_LOSSES: Dict[str, Callable] = {"ppo": ppo_actor_loss}
+
+
+def value_loss(value, value_old, target, clip: float):
+    """Clipped value loss in normalised space. All `[B]`."""
+    value_clipped = value_old + jnp.clip(value - value_old, -clip, clip)
+    return 0.5 * jnp.mean(jnp.maximum((value - target) ** 2, (value_clipped - target) ** 2))
+
+
+class PPOParams(NamedTuple):
+    actor: Dict
+    critic: Dict
+
+
+class PPOOptState(NamedTuple):
+    actor: optax.OptState
+    critic: optax.OptState
+
+
+def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=1e-5))
+
+
+def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
+    """Build `update(params, opt_state, batch, key) -> (params, opt_state, metrics)`."""
+    actor_tx = make_optimizer(config.lr, config.max_grad_norm)
+    critic_tx = make_optimizer(config.lr, config.max_grad_norm)
+    num_mb, mb = config.num_minibatches, config.minibatch_size
+
+    def actor_objective(actor_params, batch):
+        log_prob, entropy = jax.vmap(policy.log_prob_entropy, in_axes=(None, 0, 0, 0))(
+            actor_params, batch.obs, batch.avail, batch.action)
+        return policy_loss(log_prob, entropy, batch, config)
+
+    def critic_objective(critic_params, batch):
+        value = jax.vmap(lambda s: critic_net.apply(critic_params, s))(batch.global_state)
+        loss = config.value_coef * value_loss(value, batch.value_old, batch.target, config.value_clip)
+        return loss, {"ppo/value_loss": loss}
+
+    def minibatch_step(carry, batch):
+        params, opt = carry
+        (_, a_metrics), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(params.actor, batch)
+        (_, c_metrics), c_grads = jax.value_and_grad(critic_objective, has_aux=True)(params.critic, batch)
+        a_up, a_opt = actor_tx.update(a_grads, opt.actor, params.actor)
+        c_up, c_opt = critic_tx.update(c_grads, opt.critic, params.critic)
+        params = PPOParams(optax.apply_updates(params.actor, a_up), optax.apply_updates(params.critic, c_up))
+        metrics = dict(a_metrics, **c_metrics, **{"ppo/grad_norm": optax.global_norm(a_grads)})
+        return (params, PPOOptState(a_opt, c_opt)), metrics
+
+    def epoch(carry, key):
+        params, opt, batch = carry
+        perm = jax.random.permutation(key, config.batch_size)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((num_mb, mb) + x.shape[1:]), batch)
+        (params, opt), metrics = jax.lax.scan(minibatch_step, (params, opt), shuffled)
+        return (params, opt, batch), metrics
+
+    def init(params: PPOParams) -> PPOOptState:
+        return PPOOptState(actor_tx.init(params.actor), critic_tx.init(params.critic))
+
+    def update(params: PPOParams, opt: PPOOptState, batch: PPOBatch, key):
+        (params, opt, _), metrics = jax.lax.scan(
+            epoch, (params, opt, batch), jax.random.split(key, config.epochs))
+        return params, opt, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    return init, update

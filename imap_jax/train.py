@@ -1,0 +1,313 @@
+"""The training function: `make_train(config) -> train(key)`, pure, one `lax.scan` over iterations.
+
+One iteration (Algorithm 1), all inside `jit` by default:
+
+    collect: rollout (T steps x E envs) -> Transition [T, E]; finished episodes into the ring
+             buffer; pairs of recent episodes sampled for the reward-model steps
+    label:   the judge labels the pairs (in jit; or on the host with JUDGE=llm / SPLIT_UPDATE=true)
+    learn:   reward model (rm_steps x (Q-step, V-step)) -> rewards R_t, r_i -> critic values ->
+             dual advantages -> PPO epochs x minibatches -> metrics
+
+`Trainer` exposes the pieces (`init`, `collect`, `learn`, `iteration`, `chunk`) so the host loop
+(`run`) can run chunks of iterations for progress bars, JSON-lines metrics and checkpoints of
+the carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at once.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Dict, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from imap_jax import advantages, algorithms, networks, ppo, preferences
+from imap_jax.config import Config, ConfigError
+from imap_jax.rollout import (
+    RolloutState, Transition, gather_episodes, init_rollout_state, make_rollout,
+)
+
+TAPE_EPISODES = 2  # default tape length in episode lengths
+
+
+class TrainState(NamedTuple):
+    """Everything carried from one iteration to the next (a pytree of arrays; checkpointable)."""
+
+    params: ppo.PPOParams
+    opt: ppo.PPOOptState
+    value_norm: ppo.ValueNorm
+    rm_state: Any
+    rollout: RolloutState
+    key: jax.Array
+    iteration: jax.Array   # [] int32
+
+
+class Trainer:
+    """Builds every compiled piece of a run from one Config."""
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.variant = algorithms.VARIANTS[config.algo]
+        self.env = envs.make(config.env, reward=self.variant.env_reward, **config.env_kwargs)
+        env = self.env
+        self.source = algorithms.make_reward_source(self.variant, env, config)
+        if self.variant.advantage == "local" and not self.source.has_local:
+            raise ConfigError(
+                f"ALGO={config.algo} asks for local advantages but its reward source "
+                f"{self.variant.reward_source!r} has no local rewards; use a global-advantage variant.")
+        if self.variant.policy_loss not in ppo.POLICY_LOSSES:
+            raise ConfigError(f"policy loss {self.variant.policy_loss!r} of ALGO={config.algo} is not registered.")
+        self.judge = preferences.get_judge(config.judge, env, config) if self.source.uses_preferences else None
+        self.host_judge = bool(self.judge is not None and (self.judge.host or config.split_update))
+        self.tape_len = config.tape_len or TAPE_EPISODES * env.episode_length
+        if self.tape_len < env.episode_length + 1:
+            raise ConfigError(f"TAPE_LEN={self.tape_len} cannot hold one episode of "
+                              f"{env.episode_length} steps; set TAPE_LEN >= {2 * env.episode_length}.")
+        self.buffer_episodes = config.buffer_episodes or 2 * config.num_envs
+        hidden = (config.hidden, config.hidden)
+        self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init)
+        self.critic = networks.Critic(hidden)
+        self.rollout = make_rollout(env, self.policy, config.rollout_len)
+        self.ppo_init, self.ppo_update = ppo.make_ppo_update(
+            self.policy, self.critic, config, ppo.POLICY_LOSSES[self.variant.policy_loss])
+
+    # -- init ----------------------------------------------------------------------------------
+    def init(self, key) -> TrainState:
+        key, key_actor, key_critic, key_rm, key_env = jax.random.split(key, 5)
+        params = ppo.PPOParams(
+            self.policy.init(key_actor),
+            self.critic.init(key_critic, jnp.zeros((self.env.state_size,))),
+        )
+        rollout = init_rollout_state(self.env, key_env, self.config.num_envs, self.tape_len,
+                                     self.buffer_episodes)
+        return TrainState(params, self.ppo_init(params), ppo.value_norm_init(),
+                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32))
+
+    # -- collect: rollout + pair sampling --------------------------------------------------------
+    def collect(self, state: TrainState):
+        """`-> (state, traj [T, E], pairs [rm_steps, rm_pairs])`."""
+        key, key_roll, key_pairs = jax.random.split(state.key, 3)
+        rollout, traj = self.rollout(state.params.actor, state.rollout, key_roll)
+        pairs = preferences.sample_pairs(rollout.index, rollout.counter, self.tape_len, key_pairs,
+                                         (self.config.rm_steps, self.config.rm_pairs))
+        return state._replace(rollout=rollout, key=key), traj, pairs
+
+    def label(self, state: TrainState, pairs):
+        """In-jit labels `(p_a_better, valid)`, both `[rm_steps, rm_pairs]`."""
+        if self.judge is None:
+            return jnp.full(pairs.a.shape, 0.5), jnp.zeros(pairs.a.shape, bool)
+        return preferences.label_pairs_in_jit(self.judge, state.rollout.index, pairs)
+
+    # -- learn: reward model -> advantages -> PPO --------------------------------------------------
+    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid):
+        rs = state.rollout
+        max_len = self.env.episode_length
+
+        def step(rm_state, xs):
+            a, b, p, ok = xs
+            ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
+            ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
+            return self.source.update_step(rm_state, ep_a, ep_b, p, ok)
+
+        if not self.source.uses_preferences:
+            return state.rm_state, {}
+        rm_state, metrics = jax.lax.scan(step, state.rm_state, (pairs.a, pairs.b, p_a_better, valid))
+        return rm_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    def _values(self, critic_params, vn, global_state):
+        raw = jax.vmap(jax.vmap(lambda s: self.critic.apply(critic_params, s)))(global_state)
+        return raw, ppo.denormalize(vn, raw)
+
+    def learn(self, state: TrainState, traj: Transition, pairs, p_a_better, valid):
+        """`-> (state, metrics)`; labels from any judge (in jit or host)."""
+        cfg = self.config
+        valid = jnp.logical_and(valid, pairs.usable)
+        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid)
+        rewards = self.source.rewards(rm_state, traj)
+
+        raw_value, value = self._values(state.params.critic, state.value_norm, traj.global_state)
+        _, next_value = self._values(state.params.critic, state.value_norm, traj.next_global_state)
+        adv_tot, adv_local, returns = advantages.dual_advantages(
+            rewards, value, next_value, traj.terminated, traj.truncated, cfg.gamma, cfg.gae_lambda,
+            cfg.local_delta)
+        num_agents = self.env.num_agents
+        if self.variant.advantage == "local":
+            adv_agents = adv_local
+        else:
+            adv_agents = jnp.broadcast_to(adv_tot[..., None], adv_tot.shape + (num_agents,))
+        if cfg.adv_norm:
+            adv_agents = ppo.normalize_advantages(adv_agents)
+        vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
+        target = ppo.normalize(vn, returns)
+        if not cfg.value_norm:
+            raw_value = value
+
+        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
+        batch = ppo.PPOBatch(
+            obs=flat(traj.obs), avail=flat(traj.avail), action=flat(traj.action),
+            log_prob=flat(traj.log_prob), advantage=flat(adv_agents),
+            global_state=flat(traj.global_state), value_old=flat(raw_value), target=flat(target),
+            q_minus_v=flat(rewards.q_minus_v),
+        )
+        key, key_ppo = jax.random.split(state.key)
+        params, opt, ppo_metrics = self.ppo_update(state.params, state.opt, batch, key_ppo)
+        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics)
+        metrics["train/reward_mean"] = jnp.mean(rewards.global_reward)
+        metrics["train/reward_std"] = jnp.std(rewards.global_reward)
+        if rewards.weights is not None:
+            metrics["rm/w_mean"] = jnp.mean(rewards.weights)
+            metrics["rm/w_min"] = jnp.min(rewards.weights)
+            residual = advantages.residual_gae(rewards.residual, traj.terminated, traj.truncated,
+                                               cfg.gamma, cfg.gae_lambda)
+            gap = adv_tot - jnp.sum(rewards.weights * adv_local, axis=-1) - residual
+            metrics["adv/prop42_gap"] = jnp.mean(jnp.abs(gap))
+        new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
+                               state.rollout, key, state.iteration + 1)
+        return new_state, metrics
+
+    def _episode_metrics(self, traj: Transition) -> Dict[str, jax.Array]:
+        done = traj.done.astype(jnp.float32)
+        count = jnp.sum(done)
+        mean_ret = jnp.sum(done * traj.episode_return) / jnp.maximum(count, 1.0)
+        mean_len = jnp.sum(done * traj.episode_length) / jnp.maximum(count, 1.0)
+        return {
+            "train/episode_return": jnp.where(count > 0, mean_ret, jnp.nan),
+            "train/episode_length": jnp.where(count > 0, mean_len, jnp.nan),
+            "train/episodes": count,
+        }
+
+    # -- whole iterations ------------------------------------------------------------------------
+    def iteration(self, state: TrainState):
+        state, traj, pairs = self.collect(state)
+        p, valid = self.label(state, pairs)
+        return self.learn(state, traj, pairs, p, valid)
+
+    def chunk(self, state: TrainState, num_iterations: int):
+        """`num_iterations` fused iterations: `-> (state, metrics [num_iterations])`."""
+        return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=num_iterations)
+
+    def train(self, key):
+        """Pure: init + every iteration. `-> (final TrainState, metrics [num_iterations])`."""
+        return self.chunk(self.init(key), self.config.num_iterations)
+
+
+def make_train(config: Config):
+    """`train(key) -> (TrainState, metrics)`, pure; `jax.jit(jax.vmap(make_train(c)))(keys)`."""
+    return Trainer(config).train
+
+
+# -- host side: chunks, progress, logs -------------------------------------------------------------
+
+def _host_labels(trainer: Trainer, state: TrainState, pairs):
+    """Run the host judge on every pair of every seed (numpy in, numpy out)."""
+    index = state.rollout.index
+    feats_a, feats_b, ret_a, ret_b = jax.device_get(jax.vmap(preferences.pair_inputs)(index, pairs))
+    shape = ret_a.shape
+    flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
+    if trainer.judge.host:
+        p, valid = trainer.judge.fn(flat(feats_a), flat(feats_b), flat(ret_a), flat(ret_b))
+    else:
+        p, valid = jax.vmap(trainer.judge.fn)(flat(feats_a), flat(feats_b), flat(ret_a), flat(ret_b))
+    return (jnp.asarray(np.asarray(p, np.float32).reshape(shape)),
+            jnp.asarray(np.asarray(valid, bool).reshape(shape)))
+
+
+def _to_json(value):
+    value = float(value)
+    return None if math.isnan(value) else value
+
+
+def run_dir_for(config: Config) -> Path:
+    stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
+    return Path(config.out_dir) / f"{config.env}_{config.algo}_{stamp}"
+
+
+class Runner:
+    """Compiled, vmapped-over-seeds pieces for the host loop."""
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.trainer = Trainer(config)
+        t = self.trainer
+        self.init = jax.jit(jax.vmap(t.init))
+        self._chunks = {}
+        self.collect = jax.jit(jax.vmap(t.collect), donate_argnums=0)
+        self.learn = jax.jit(jax.vmap(t.learn), donate_argnums=0)
+
+    def keys(self):
+        return jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.seeds)
+
+    def run_iterations(self, state, n: int):
+        """Advance every seed by `n` iterations. `-> (state, metrics dict of [seeds, n])`."""
+        t = self.trainer
+        if not t.host_judge:
+            if n not in self._chunks:
+                self._chunks[n] = jax.jit(jax.vmap(lambda s: t.chunk(s, n)), donate_argnums=0)
+            return self._chunks[n](state)
+        history = []
+        for _ in range(n):
+            state, traj, pairs = self.collect(state)
+            p, valid = _host_labels(t, state, pairs)
+            state, metrics = self.learn(state, traj, pairs, p, valid)
+            history.append(metrics)
+        return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
+
+
+def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True,
+        on_chunk=None) -> Dict[str, Any]:
+    """Train `config.seeds` seeds in chunks of `chunk_iters` iterations; write config.json,
+    metrics.jsonl (one line per iteration, seed means plus per-seed returns) and summary.json.
+
+    `on_chunk(state, iteration)` is called after each chunk (e.g. to save a checkpoint).
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(run_dir) if run_dir is not None else run_dir_for(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2, default=str))
+    runner = Runner(config)
+    steps_per_iter = config.batch_size
+    start = time.time()
+    state = runner.init(runner.keys())
+    done_iters, last_return = 0, None
+    bar = tqdm(total=config.num_iterations * steps_per_iter, unit="step", unit_scale=True,
+               disable=not progress, desc=f"{config.env} {config.algo}")
+    curve = []
+    with open(run_dir / "metrics.jsonl", "w") as log:
+        while done_iters < config.num_iterations:
+            n = min(config.chunk_iters, config.num_iterations - done_iters)
+            state, metrics = runner.run_iterations(state, n)
+            metrics = jax.device_get(metrics)
+            for j in range(n):
+                it = done_iters + j + 1
+                row = {"iteration": it, "env_steps": it * steps_per_iter,
+                       "time_s": round(time.time() - start, 2)}
+                for name, arr in metrics.items():
+                    row[name] = _to_json(np.nanmean(arr[:, j])) if np.any(~np.isnan(arr[:, j])) else None
+                per_seed = [_to_json(x) for x in metrics["train/episode_return"][:, j]]
+                row["train/episode_return_per_seed"] = per_seed
+                if row["train/episode_return"] is not None:
+                    last_return = row["train/episode_return"]
+                    curve.append((row["env_steps"], last_return))
+                log.write(json.dumps(row) + "\n")
+            log.flush()
+            done_iters += n
+            bar.update(n * steps_per_iter)
+            bar.set_postfix(ret=f"{last_return:.1f}" if last_return is not None else "n/a")
+            if on_chunk is not None:
+                on_chunk(state, done_iters)
+    bar.close()
+    wall = time.time() - start
+    summary = {
+        "env": config.env, "algo": config.algo, "seeds": config.seeds,
+        "iterations": done_iters, "env_steps_per_seed": done_iters * steps_per_iter,
+        "final_return": last_return, "wall_s": round(wall, 1),
+        "env_steps_per_s": round(done_iters * steps_per_iter * config.seeds / wall, 1),
+        "curve": curve, "run_dir": str(run_dir),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
