@@ -26,6 +26,8 @@ _FAMILIES: Dict[str, Tuple[str, ...]] = {
         for race in ("protoss", "terran", "zerg")
         for size in ("5_vs_5", "10_vs_10", "10_vs_11")
     ),
+    # two tiny cooperative tasks for fast trainer tests (envs/toy.py)
+    "envs.toy": ("toy_continuous", "toy_discrete"),
 }
 
 # short names: ENV=halfcheetah means the default split.
