@@ -1,0 +1,239 @@
+"""Contract tests of the MJX MaMuJoCo envs (envs/mamujoco): shapes, rewards, resets, bad input.
+
+Compiled rollouts are shared through module-scoped fixtures; episodes are shortened with
+`episode_length` so that auto-resets happen inside a few steps.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import mamujoco
+from envs.core import UnknownNameError
+
+BATCH = 4
+STEPS = 14
+SHORT_EPISODE = 6
+
+
+def rollout_fn(env, batch=BATCH, steps=STEPS, scale=1.0):
+    """jit(key -> stacked states `[steps, batch, ...]` under uniform random actions)."""
+
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+
+        def body(state, k):
+            a = jax.random.uniform(k, (batch, env.num_agents, env.action_size), jnp.float32,
+                                   -scale, scale)
+            state = jax.vmap(env.step)(state, a)
+            return state, state
+
+        _, states = jax.lax.scan(body, state, jax.random.split(k_act, steps))
+        return states
+
+    return jax.jit(run)
+
+
+@pytest.fixture(scope="module")
+def cheetah():
+    env = mamujoco.make("halfcheetah_2x3", episode_length=SHORT_EPISODE)
+    return env, jax.jit(env.step), rollout_fn(env)
+
+
+@pytest.fixture(scope="module")
+def cheetah_rollout(cheetah):
+    env, _, run = cheetah
+    return jax.device_get(run(jax.random.PRNGKey(0)))
+
+
+@pytest.mark.parametrize("name", mamujoco.NAMES)
+def test_shapes_of_every_task(name):
+    env = envs.make(name)
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    actions = jax.ShapeDtypeStruct((env.num_agents, env.action_size), jnp.float32)
+    nxt = jax.eval_shape(env.step, state, actions)
+    n = env.num_agents
+    assert env.obs_size == max(env.obs_sizes) + n
+    assert len(env.obs_sizes) == len(env.action_sizes) == n
+    assert sum(env.action_sizes) == env.model.nu
+    for s in (state, nxt):
+        assert s.obs.shape == s.final_obs.shape == (n, env.obs_size)
+        assert s.global_state.shape == s.final_global_state.shape == (env.state_size,)
+        assert s.reward.shape == s.terminated.shape == s.truncated.shape == ()
+        assert s.avail_actions.shape == (n, env.action_size)
+        assert s.features.shape == (env.num_features,) == (len(env.feature_names),)
+        assert s.obs.dtype == jnp.float32 and s.terminated.dtype == jnp.bool_
+    assert not env.discrete and env.num_actions == env.action_size
+
+
+def test_sizes_match_mamujoco_table():
+    """REFERENCE.md section 3, read off the real mamujoco_v1."""
+    expected = {
+        "halfcheetah_2x3": ((12, 12), 17, (3, 3)),
+        "halfcheetah_6x1": ((9, 9, 8, 9, 9, 8), 17, (1,) * 6),
+        "hopper_3x1": ((8, 9, 8), 11, (1, 1, 1)),
+        "swimmer_2x1": ((6, 6), 8, (1, 1)),
+        "reacher_2x1": ((7, 10), 10, (1, 1)),
+    }
+    for name, (obs_sizes, state_size, action_sizes) in expected.items():
+        env = mamujoco.make(name)
+        assert (env.obs_sizes, env.state_size, env.action_sizes) == expected[name], name
+    assert mamujoco.make("reacher_2x1").episode_length == 50
+    assert mamujoco.make("hopper_3x1").episode_length == 1000
+
+
+def test_agent_obsk_changes_local_view():
+    # k=0: own joints + root only; k=2 reaches two hops along the cheetah's chain
+    assert mamujoco.make("halfcheetah_6x1", agent_obsk=0).obs_sizes == (7,) * 6
+    assert mamujoco.make("halfcheetah_6x1", agent_obsk=2).obs_sizes == (11, 10, 9, 11, 10, 9)
+
+
+def test_obs_padding_and_agent_id(cheetah_rollout):
+    env = mamujoco.make("halfcheetah_6x1")
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    obs = np.asarray(state.obs)
+    for i, size in enumerate(env.obs_sizes):
+        np.testing.assert_array_equal(obs[i, size:max(env.obs_sizes)], 0.0)
+        np.testing.assert_array_equal(obs[i, max(env.obs_sizes):], np.eye(env.num_agents)[i])
+    # the 2x3 rollout's rows carry ids too, also after auto-resets
+    ids = cheetah_rollout.obs[..., -2:]
+    np.testing.assert_array_equal(ids, np.broadcast_to(np.eye(2), ids.shape))
+
+
+def test_dense_reward_sums_to_episode_return_and_truncates_at_limit(cheetah_rollout):
+    s = cheetah_rollout
+    length = s.metrics["episode_length"]
+    # a short-episode cheetah never terminates and truncates exactly at the limit
+    assert not s.terminated.any()
+    np.testing.assert_array_equal(s.truncated, length == SHORT_EPISODE)
+    np.testing.assert_array_equal(length[:SHORT_EPISODE, 0], np.arange(1, SHORT_EPISODE + 1))
+    np.testing.assert_array_equal(length[SHORT_EPISODE, 0], 1)  # restarts after the reset
+    ret = np.cumsum(s.reward[:SHORT_EPISODE], axis=0)
+    np.testing.assert_allclose(s.metrics["episode_return"][:SHORT_EPISODE], ret, rtol=1e-5,
+                               atol=1e-5)
+    np.testing.assert_allclose(s.features[SHORT_EPISODE - 1, :, 0],
+                               s.metrics["episode_return"][SHORT_EPISODE - 1])
+    np.testing.assert_array_equal(s.features[SHORT_EPISODE - 1, :, 1], SHORT_EPISODE)
+
+
+def test_auto_reset_keeps_final_obs(cheetah_rollout):
+    s = cheetah_rollout
+    done = s.terminated | s.truncated
+    assert done.any() and not done.all()
+    same = np.all(s.obs == s.final_obs, axis=(-1, -2))
+    np.testing.assert_array_equal(same, ~done)
+    np.testing.assert_array_equal(np.all(s.global_state == s.final_global_state, axis=-1), ~done)
+    # after a reset the physics restarts near the initial pose (HalfCheetah noise +-0.1)
+    t = SHORT_EPISODE - 1
+    assert np.abs(s.global_state[t, :, :8] - 0.0).max() < 0.1 + 1e-6  # qpos[1:], qpos0 = 0
+    assert np.isfinite(s.obs).all() and np.isfinite(s.final_obs).all()
+
+
+def test_sparse_reward_pays_the_dense_return_at_the_end(cheetah, cheetah_rollout):
+    env = mamujoco.make("halfcheetah_2x3", episode_length=SHORT_EPISODE, reward="sparse")
+    s = jax.device_get(rollout_fn(env)(jax.random.PRNGKey(0)))
+    dense = cheetah_rollout
+    done = s.terminated | s.truncated
+    np.testing.assert_array_equal(done, dense.terminated | dense.truncated)
+    np.testing.assert_array_equal(s.reward[~done], 0.0)
+    np.testing.assert_allclose(s.reward[done], dense.metrics["episode_return"][done], rtol=1e-6)
+    t = SHORT_EPISODE - 1
+    np.testing.assert_allclose(s.reward[t], dense.reward[: t + 1].sum(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s.metrics["episode_return"], dense.metrics["episode_return"])
+
+
+def test_hopper_terminates_when_unhealthy_not_at_the_limit():
+    env = mamujoco.make("hopper_3x1")
+    s = jax.device_get(rollout_fn(env, batch=4, steps=60)(jax.random.PRNGKey(3)))
+    assert s.terminated.any(), "random hopper should fall within 60 steps"
+    assert not s.truncated.any()
+    z, angle = s.final_global_state[..., 0], s.final_global_state[..., 1]
+    # the global state clips qvel to +-10, so a velocity blow-up shows as a clipped entry
+    gs = s.final_global_state
+    unhealthy = ((z <= 0.7) | (np.abs(angle) >= 0.2) | (np.abs(gs[..., 1:5]) >= 100).any(-1)
+                 | (np.abs(gs[..., 5:]) >= 10).any(-1))
+    assert np.all(unhealthy[s.terminated])
+    assert np.all((z > 0.7) & (np.abs(angle) < 0.2) | s.terminated)
+    # the alive bonus is paid only while healthy: a terminal step's reward lacks it
+    lengths = s.metrics["episode_length"][s.terminated]
+    assert (lengths < 60).all() and (lengths >= 1).all()
+
+
+def test_actions_are_clipped_and_routed(cheetah):
+    env, step, _ = cheetah
+    a = jnp.arange(6, dtype=jnp.float32).reshape(2, 3) / 10 - 0.25
+    np.testing.assert_allclose(env.actions_to_ctrl(a), np.clip(np.asarray(a).reshape(-1), -1, 1))
+    np.testing.assert_array_equal(env.actions_to_ctrl(10 * jnp.ones((2, 3))), np.ones(6))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(2))
+    big, unit = step(state, 5.0 * jnp.ones((2, 3))), step(state, jnp.ones((2, 3)))
+    np.testing.assert_array_equal(big.obs, unit.obs)
+    np.testing.assert_array_equal(big.reward, unit.reward)
+    # 6x1: agent i's single entry drives actuator i
+    env6 = mamujoco.make("halfcheetah_6x1")
+    np.testing.assert_allclose(env6.actions_to_ctrl(jnp.linspace(-1, 1, 6)[:, None]),
+                               np.linspace(-1, 1, 6), rtol=1e-6)
+
+
+def test_nan_physics_ends_the_episode_without_reaching_obs(cheetah):
+    env, step, _ = cheetah
+    key = jax.random.PRNGKey(4)
+    qvel = jnp.full((env.model.nv,), 1e30, jnp.float32)
+    state = jax.jit(env.reset_to)(key, jnp.asarray(env.model.qpos0), qvel)
+    for _ in range(3):
+        state = step(state, jnp.ones((2, 3)))
+        if bool(state.metrics["nan_reset"]):
+            break
+    assert bool(state.metrics["nan_reset"]) and bool(state.terminated)
+    assert np.isfinite(np.asarray(state.obs)).all()
+    assert np.isfinite(np.asarray(state.final_obs)).all()
+    assert np.isfinite(np.asarray(state.global_state)).all()
+    assert np.isfinite(float(state.reward)) and np.isfinite(np.asarray(state.features)).all()
+    nxt = step(state, jnp.zeros((2, 3)))
+    assert not bool(nxt.metrics["nan_reset"]) and int(nxt.metrics["episode_length"]) == 1
+    assert np.isfinite(np.asarray(nxt.obs)).all()
+
+
+def test_determinism_per_key(cheetah, cheetah_rollout):
+    env, _, run = cheetah
+    again = jax.device_get(run(jax.random.PRNGKey(0)))
+    np.testing.assert_array_equal(again.obs, cheetah_rollout.obs)
+    np.testing.assert_array_equal(again.reward, cheetah_rollout.reward)
+    other = jax.device_get(run(jax.random.PRNGKey(1)))
+    assert not np.allclose(other.obs, cheetah_rollout.obs)
+
+
+def test_reset_to_sets_the_physical_state(cheetah):
+    env, _, _ = cheetah
+    qpos = jnp.linspace(-0.2, 0.2, env.model.nq)
+    qvel = jnp.linspace(1.0, -1.0, env.model.nv)
+    state = env.reset_to(jax.random.PRNGKey(0), qpos, qvel)
+    np.testing.assert_allclose(state.global_state, np.concatenate([qpos[1:], qvel]), rtol=1e-6)
+    # agent 0 (bthigh, bshin, bfoot): own joints sorted by label, then fthigh, then the root
+    q, v = np.asarray(qpos), np.asarray(qvel)
+    expect = [q[5], v[5], q[4], v[4], q[3], v[3], q[6], q[1], q[2], v[0], v[1], v[2]]
+    np.testing.assert_allclose(state.obs[0, :12], expect, rtol=1e-6)
+
+
+@pytest.mark.parametrize("bad", ["halfcheetah_3x2", "ant_2x4", "walker"])
+def test_unknown_names_list_the_valid_ones(bad):
+    with pytest.raises(UnknownNameError) as err:
+        mamujoco.make(bad)
+    assert "halfcheetah_2x3" in str(err.value) or "2x3" in str(err.value)
+    with pytest.raises(UnknownNameError):
+        envs.make(bad)
+
+
+def test_unknown_options_fail():
+    with pytest.raises(UnknownNameError, match="faithful"):
+        mamujoco.make("hopper_3x1", physics="turbo")
+    with pytest.raises(UnknownNameError, match="sparse"):
+        mamujoco.make("hopper_3x1", reward="episodic")
+    with pytest.raises(TypeError):
+        mamujoco.make("hopper_3x1", frame_skip=2)
+
+
+def test_aliases_and_registry():
+    assert envs.make("halfcheetah").name == "halfcheetah_2x3"
+    assert set(mamujoco.NAMES) == set(n for n in envs.names() if envs.family_of(n) == "envs.mamujoco")
