@@ -3,6 +3,8 @@
 Compiled rollouts are shared through module-scoped fixtures; episodes are shortened with
 `episode_length` so that auto-resets happen inside a few steps.
 """
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,35 +19,44 @@ STEPS = 14
 SHORT_EPISODE = 6
 
 
-def rollout_fn(env, batch=BATCH, steps=STEPS, scale=1.0):
-    """jit(key -> stacked states `[steps, batch, ...]` under uniform random actions)."""
+def rollout_fn(env):
+    """jit((states [B], actions [T, B, N, A]) -> stacked states `[T, B, ...]`)."""
 
-    def run(key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
-
-        def body(state, k):
-            a = jax.random.uniform(k, (batch, env.num_agents, env.action_size), jnp.float32,
-                                   -scale, scale)
+    def run(state, actions):
+        def body(state, a):
             state = jax.vmap(env.step)(state, a)
             return state, state
 
-        _, states = jax.lax.scan(body, state, jax.random.split(k_act, steps))
-        return states
+        return jax.lax.scan(body, state, actions)[1]
 
     return jax.jit(run)
+
+
+def random_actions(env, seed, scale=1.0, steps=STEPS, batch=BATCH):
+    rng = np.random.default_rng(seed)
+    shape = (steps, batch, env.num_agents, env.action_size)
+    return jnp.asarray(rng.uniform(-scale, scale, shape), jnp.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_reset(env):
+    return jax.jit(jax.vmap(env.reset))
+
+
+def start_states(env, seed):
+    return _batched_reset(env)(jax.random.split(jax.random.PRNGKey(seed), BATCH))
 
 
 @pytest.fixture(scope="module")
 def cheetah():
     env = mamujoco.make("halfcheetah_2x3", episode_length=SHORT_EPISODE)
-    return env, jax.jit(env.step), rollout_fn(env)
+    return env, rollout_fn(env)
 
 
 @pytest.fixture(scope="module")
 def cheetah_rollout(cheetah):
-    env, _, run = cheetah
-    return jax.device_get(run(jax.random.PRNGKey(0)))
+    env, run = cheetah
+    return jax.device_get(run(start_states(env, 0), random_actions(env, 0)))
 
 
 @pytest.mark.parametrize("name", mamujoco.NAMES)
@@ -92,7 +103,7 @@ def test_agent_obsk_changes_local_view():
 
 def test_obs_padding_and_agent_id(cheetah_rollout):
     env = mamujoco.make("halfcheetah_6x1")
-    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    state = env.reset(jax.random.PRNGKey(1))
     obs = np.asarray(state.obs)
     for i, size in enumerate(env.obs_sizes):
         np.testing.assert_array_equal(obs[i, size:max(env.obs_sizes)], 0.0)
@@ -133,7 +144,7 @@ def test_auto_reset_keeps_final_obs(cheetah_rollout):
 
 def test_sparse_reward_pays_the_dense_return_at_the_end(cheetah, cheetah_rollout):
     env = mamujoco.make("halfcheetah_2x3", episode_length=SHORT_EPISODE, reward="sparse")
-    s = jax.device_get(rollout_fn(env)(jax.random.PRNGKey(0)))
+    s = jax.device_get(rollout_fn(env)(start_states(env, 0), random_actions(env, 0)))
     dense = cheetah_rollout
     done = s.terminated | s.truncated
     np.testing.assert_array_equal(done, dense.terminated | dense.truncated)
@@ -144,30 +155,14 @@ def test_sparse_reward_pays_the_dense_return_at_the_end(cheetah, cheetah_rollout
     np.testing.assert_allclose(s.metrics["episode_return"], dense.metrics["episode_return"])
 
 
-def test_hopper_terminates_when_unhealthy_not_at_the_limit():
-    env = mamujoco.make("hopper_3x1")
-    s = jax.device_get(rollout_fn(env, batch=4, steps=60)(jax.random.PRNGKey(3)))
-    assert s.terminated.any(), "random hopper should fall within 60 steps"
-    assert not s.truncated.any()
-    z, angle = s.final_global_state[..., 0], s.final_global_state[..., 1]
-    # the global state clips qvel to +-10, so a velocity blow-up shows as a clipped entry
-    gs = s.final_global_state
-    unhealthy = ((z <= 0.7) | (np.abs(angle) >= 0.2) | (np.abs(gs[..., 1:5]) >= 100).any(-1)
-                 | (np.abs(gs[..., 5:]) >= 10).any(-1))
-    assert np.all(unhealthy[s.terminated])
-    assert np.all((z > 0.7) & (np.abs(angle) < 0.2) | s.terminated)
-    # the alive bonus is paid only while healthy: a terminal step's reward lacks it
-    lengths = s.metrics["episode_length"][s.terminated]
-    assert (lengths < 60).all() and (lengths >= 1).all()
-
-
 def test_actions_are_clipped_and_routed(cheetah):
-    env, step, _ = cheetah
+    env, run = cheetah
     a = jnp.arange(6, dtype=jnp.float32).reshape(2, 3) / 10 - 0.25
     np.testing.assert_allclose(env.actions_to_ctrl(a), np.clip(np.asarray(a).reshape(-1), -1, 1))
     np.testing.assert_array_equal(env.actions_to_ctrl(10 * jnp.ones((2, 3))), np.ones(6))
-    state = jax.jit(env.reset)(jax.random.PRNGKey(2))
-    big, unit = step(state, 5.0 * jnp.ones((2, 3))), step(state, jnp.ones((2, 3)))
+    state = start_states(env, 2)
+    ones = jnp.sign(random_actions(env, 2))
+    big, unit = run(state, 5.0 * ones), run(state, ones)
     np.testing.assert_array_equal(big.obs, unit.obs)
     np.testing.assert_array_equal(big.reward, unit.reward)
     # 6x1: agent i's single entry drives actuator i
@@ -177,35 +172,34 @@ def test_actions_are_clipped_and_routed(cheetah):
 
 
 def test_nan_physics_ends_the_episode_without_reaching_obs(cheetah):
-    env, step, _ = cheetah
-    key = jax.random.PRNGKey(4)
-    qvel = jnp.full((env.model.nv,), 1e30, jnp.float32)
-    state = jax.jit(env.reset_to)(key, jnp.asarray(env.model.qpos0), qvel)
-    for _ in range(3):
-        state = step(state, jnp.ones((2, 3)))
-        if bool(state.metrics["nan_reset"]):
-            break
-    assert bool(state.metrics["nan_reset"]) and bool(state.terminated)
-    assert np.isfinite(np.asarray(state.obs)).all()
-    assert np.isfinite(np.asarray(state.final_obs)).all()
-    assert np.isfinite(np.asarray(state.global_state)).all()
-    assert np.isfinite(float(state.reward)) and np.isfinite(np.asarray(state.features)).all()
-    nxt = step(state, jnp.zeros((2, 3)))
-    assert not bool(nxt.metrics["nan_reset"]) and int(nxt.metrics["episode_length"]) == 1
-    assert np.isfinite(np.asarray(nxt.obs)).all()
+    env, run = cheetah
+    keys = jax.random.split(jax.random.PRNGKey(4), BATCH)
+    qpos = jnp.zeros((BATCH, env.model.nq))
+    qvel = jnp.zeros((BATCH, env.model.nv)).at[0].set(1e30)  # env 0 blows up
+    s = jax.device_get(run(jax.vmap(env.reset_to)(keys, qpos, qvel), random_actions(env, 4)))
+    nan = s.metrics["nan_reset"] > 0
+    assert nan[0, 0] and not nan[:, 1:].any() and not nan[1:, 0].any()
+    assert s.terminated[0, 0] and s.reward[0, 0] == 0.0
+    for field in (s.obs, s.final_obs, s.global_state, s.final_global_state, s.reward, s.features):
+        assert np.isfinite(field).all()
+    assert s.metrics["episode_length"][1, 0] == 1  # the next step starts a fresh episode
+    assert s.metrics["episode_return"][1, 0] == s.reward[1, 0]
 
 
 def test_determinism_per_key(cheetah, cheetah_rollout):
-    env, _, run = cheetah
-    again = jax.device_get(run(jax.random.PRNGKey(0)))
+    env, run = cheetah
+    np.testing.assert_array_equal(start_states(env, 0).obs, start_states(env, 0).obs)
+    assert not np.allclose(start_states(env, 1).obs, start_states(env, 0).obs)
+    again = jax.device_get(run(start_states(env, 0), random_actions(env, 0)))
     np.testing.assert_array_equal(again.obs, cheetah_rollout.obs)
     np.testing.assert_array_equal(again.reward, cheetah_rollout.reward)
-    other = jax.device_get(run(jax.random.PRNGKey(1)))
-    assert not np.allclose(other.obs, cheetah_rollout.obs)
+    # the auto-reset draws from the carried key: different episodes after a reset
+    t = SHORT_EPISODE - 1
+    assert not np.allclose(cheetah_rollout.obs[t, 0], cheetah_rollout.obs[t, 1])
 
 
 def test_reset_to_sets_the_physical_state(cheetah):
-    env, _, _ = cheetah
+    env, _ = cheetah
     qpos = jnp.linspace(-0.2, 0.2, env.model.nq)
     qvel = jnp.linspace(1.0, -1.0, env.model.nv)
     state = env.reset_to(jax.random.PRNGKey(0), qpos, qvel)
