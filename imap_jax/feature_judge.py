@@ -31,18 +31,22 @@ import jax.numpy as jnp
 from envs.combat import features as combat_features
 
 DEFAULT_MAX_STEPS = 200  # normaliser for `steps` when the env's episode length is not given
-DEFAULT_TEMPERATURE = 0.1  # one tenth of the win weight: a won vs lost pair gets p ~ 1
+DEFAULT_TEMPERATURE = 0.1  # a score gap of 0.3 (e.g. 30% more ally health) gives p = 0.95
 
 
 @dataclass(frozen=True)
 class FeatureWeights:
     """Weights of the terminal-feature score (see the module docstring).
 
-    The win bonus dominates; health and shield fractions on each side come next; deaths add to
-    the health terms (a dead unit already has health 0); a short win is a tie-breaker.
+    The win bonus dominates: it exceeds the largest lead a lost episode can have on the other
+    terms (a winner has removed all enemy health, so only the ally terms can favour the loser:
+    health 1 + shields 0.5 + deaths 0.5 = 2), so this judge agrees with the rule judge whenever
+    the rule is decisive and breaks the rule's ties with the prompt's criteria. Health and
+    shield fractions on each side come next; deaths add to the health terms (a dead unit already
+    has health 0); a short win is a tie-breaker among wins.
     """
 
-    win: float = 1.0
+    win: float = 3.0
     ally_health: float = 1.0
     ally_shield: float = 0.5
     enemy_health: float = 1.0

@@ -67,6 +67,15 @@ def test_obvious_pairs_prefer_the_better_episode(batch_judge):
     assert p[1] > 0.9
 
 
+def test_a_win_beats_any_loss(batch_judge):
+    narrow_win = episode(ally_health=(0.01, 0.0, 0.0), ally_shield=(0.0, 0.0, 0.0), steps=100)
+    timed_out_unharmed = episode(ally_health=(1.0, 1.0, 1.0), ally_shield=(1.0, 1.0, 1.0),
+                                 enemy_health=(0.01, 0.0, 0.0, 0.0), enemy_shield=(1, 0, 0, 0),
+                                 steps=100)
+    p = label(batch_judge, [(narrow_win, timed_out_unharmed)])
+    assert p[0] > 0.99
+
+
 def test_ties_are_exactly_half_and_labels_antisymmetric(batch_judge):
     a = episode(ally_health=(0.3, 0.0, 0.7), enemy_health=(0.0, 0.2, 0.0, 0.0))
     b = episode(ally_health=(0.5, 0.5, 0.0), enemy_health=(0.1, 0.0, 0.0, 0.3), steps=70)

@@ -1,0 +1,279 @@
+"""How often two preference judges agree on the same episode pairs.
+
+    python -m imap_jax.judge_agreement --env protoss_5_vs_5 --judges rule,features
+    LLM_URL=http://127.0.0.1:8000 LLM_MODEL=Qwen/Qwen3-4B \\
+        python -m imap_jax.judge_agreement --env protoss_5_vs_5 --judges features,llm --pairs 256
+    python -m imap_jax.judge_agreement --judges features,llm --serve-smollm2 --pairs 8
+
+Episodes come from the combat env (`--source env`) under a policy that mixes the built-in AI
+with random valid actions, each env at its own noise level from 0 (the AI) to 1 (random), so
+that wins, losses and everything between show up; or from random plausible feature vectors
+(`--source synthetic`, no env compile). Pairs are drawn uniformly among distinct episodes.
+
+A label is decisive when `|p - 0.5| > margin`: it says "a" or "b", otherwise "tie". The report
+gives, per judge, how often it is decisive, and per pair of judges the 3x3 table of
+(a, tie, b) outcomes, the agreement among pairs both call decisively, the agreement over all
+pairs (ties included), and the correlation of p. For the LLM, its stats (latency, cache hit
+rate, fallbacks) are printed too.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from types import SimpleNamespace
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from envs.combat import features as combat_features
+
+OUTCOMES = ("a", "tie", "b")
+DEFAULT_MARGIN = 0.05
+
+
+# -- episodes --------------------------------------------------------------------------------------
+
+def scenario_namespace(name: str, episode_length: int):
+    """Attributes the judges read from a combat env, from the scenario name alone."""
+    race, n, _, m = name.split("_")
+    return SimpleNamespace(name=name, race=race, num_allies=int(n), num_enemies=int(m),
+                           unit_type_names=combat_features.RACE_UNITS[race],
+                           episode_length=episode_length)
+
+
+def synthetic_features(rng: np.random.Generator, n_allies: int, n_enemies: int,
+                       count: int, max_steps: int, shields: bool) -> np.ndarray:
+    """`[count, F]` random but consistent terminal features: dead units have 0 health,
+    deaths match, `won` means every enemy died, enemies mirror the allies' unit types."""
+    n_types = 3
+    out = []
+    for _ in range(count):
+        ally_t = rng.integers(0, n_types, n_allies)
+        enemy_t = np.resize(ally_t, n_enemies)
+        ally_alive = rng.random(n_allies) < rng.random()
+        enemy_alive = rng.random(n_enemies) < rng.random()
+        ally_h = np.where(ally_alive, rng.uniform(0.05, 1.0, n_allies), 0.0)
+        enemy_h = np.where(enemy_alive, rng.uniform(0.05, 1.0, n_enemies), 0.0)
+        ally_s = ally_h * rng.random(n_allies) if shields else np.zeros(n_allies)
+        enemy_s = enemy_h * rng.random(n_enemies) if shields else np.zeros(n_enemies)
+        won = float(not enemy_alive.any())
+        out.append(np.concatenate([
+            ally_t, ally_h, ally_s, enemy_t, enemy_h, enemy_s,
+            [n_allies - ally_alive.sum(), n_enemies - enemy_alive.sum(),
+             rng.integers(10, max_steps + 1), won]]))
+    return np.asarray(out, np.float32)
+
+
+def env_features(env, num_envs: int, num_steps: int, seed: int) -> np.ndarray:
+    """`[episodes, F]` features of every episode finished in `num_steps` steps of `num_envs`
+    combat envs; env e takes a random valid action with probability e / (num_envs - 1), the
+    built-in AI's action otherwise."""
+    import jax
+    import jax.numpy as jnp
+
+    noise = jnp.linspace(0.0, 1.0, num_envs)
+
+    def act(state, key, eps):
+        key_mix, key_rand = jax.random.split(key)
+        logits = jnp.where(state.avail_actions, 0.0, -jnp.inf)
+        random = jax.random.categorical(key_rand, logits)
+        scripted = env.heuristic_actions(state)
+        use_random = jax.random.uniform(key_mix, random.shape) < eps
+        return jnp.where(use_random, random, scripted).astype(jnp.int32)
+
+    def rollout(key):
+        key_reset, key_steps = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
+
+        def body(states, key):
+            keys = jax.random.split(key, num_envs)
+            actions = jax.vmap(act)(states, keys, noise)
+            states = jax.vmap(env.step)(states, actions)
+            return states, (states.features, states.done)
+
+        _, (feats, done) = jax.lax.scan(body, states, jax.random.split(key_steps, num_steps))
+        return feats, done
+
+    feats, done = jax.jit(rollout)(jax.random.PRNGKey(seed))
+    feats, done = np.asarray(feats), np.asarray(done)
+    return feats[done]
+
+
+def sample_pairs(num_episodes: int, num_pairs: int, rng: np.random.Generator
+                 ) -> Tuple[np.ndarray, np.ndarray]:
+    """`[P]`, `[P]` indices of distinct episodes, uniformly."""
+    if num_episodes < 2:
+        raise ValueError(f"need at least 2 episodes, got {num_episodes}")
+    a = rng.integers(0, num_episodes, num_pairs)
+    b = (a + rng.integers(1, num_episodes, num_pairs)) % num_episodes
+    return a, b
+
+
+def sparse_returns(features: np.ndarray) -> np.ndarray:
+    """`[...]` the combat env's sparse episode return: +1 for a win, -1 otherwise."""
+    return np.where(features[..., -1] > 0.5, 1.0, -1.0).astype(np.float32)
+
+
+# -- agreement -------------------------------------------------------------------------------------
+
+def outcomes(p: np.ndarray, margin: float = DEFAULT_MARGIN) -> np.ndarray:
+    """`[P]` int: 0 "a", 1 "tie", 2 "b" (index into OUTCOMES)."""
+    p = np.asarray(p, np.float64)
+    return np.where(p > 0.5 + margin, 0, np.where(p < 0.5 - margin, 2, 1))
+
+
+def agreement(p1: np.ndarray, p2: np.ndarray, margin: float = DEFAULT_MARGIN) -> Dict[str, object]:
+    """Agreement of two judges' labels `[P]` on the same pairs.
+
+    Returns: `table` `[3, 3]` counts (rows judge 1, columns judge 2, in OUTCOMES order),
+    `both_decisive` count, `decisive_agreement` (fraction of those where both pick the same
+    episode; nan when none), `agreement` (same outcome, ties included), `correlation` of p
+    (nan when either is constant).
+    """
+    o1, o2 = outcomes(p1, margin), outcomes(p2, margin)
+    table = np.zeros((3, 3), int)
+    np.add.at(table, (o1, o2), 1)
+    both = (o1 != 1) & (o2 != 1)
+    p1, p2 = np.asarray(p1, np.float64), np.asarray(p2, np.float64)
+    constant = p1.std() == 0 or p2.std() == 0
+    return {
+        "table": table,
+        "both_decisive": int(both.sum()),
+        "decisive_agreement": float((o1[both] == o2[both]).mean()) if both.any() else float("nan"),
+        "agreement": float((o1 == o2).mean()) if len(o1) else float("nan"),
+        "correlation": float("nan") if constant else float(np.corrcoef(p1, p2)[0, 1]),
+    }
+
+
+def format_report(names: Sequence[str], labels: Dict[str, np.ndarray],
+                  margin: float = DEFAULT_MARGIN) -> str:
+    """Text report: per judge decisiveness, per pair of judges the agreement and the table."""
+    lines = []
+    n_pairs = len(next(iter(labels.values())))
+    lines.append(f"{n_pairs} pairs; a label is decisive when |p - 0.5| > {margin}")
+    for name in names:
+        o = outcomes(labels[name], margin)
+        counts = ", ".join(f"{k} {np.mean(o == i):.1%}" for i, k in enumerate(OUTCOMES))
+        lines.append(f"  {name:>9}: {counts}")
+    for first, second in itertools.combinations(names, 2):
+        ag = agreement(labels[first], labels[second], margin)
+        lines.append(f"{first} vs {second}: decisive agreement {ag['decisive_agreement']:.1%} "
+                     f"of {ag['both_decisive']} pairs both call; outcome agreement "
+                     f"{ag['agreement']:.1%}; correlation of p {ag['correlation']:.3f}")
+        lines.append(f"  rows {first}, columns {second} ({' / '.join(OUTCOMES)}):")
+        for k, row in zip(OUTCOMES, ag["table"]):
+            lines.append(f"    {k:>3}: " + " ".join(f"{c:6d}" for c in row))
+    return "\n".join(lines)
+
+
+# -- judges ----------------------------------------------------------------------------------------
+
+def in_jit_labels(fn, fa, fb, ra, rb) -> np.ndarray:
+    import jax
+
+    p, _ = jax.jit(jax.vmap(fn))(fa, fb, ra, rb)
+    return np.asarray(p)
+
+
+def label_with(name: str, env, fa, fb, ra, rb, llm) -> np.ndarray:
+    """`[P]` labels of judge `name` (rule | features | llm)."""
+    if name == "rule":
+        from imap_jax.llm_judge import rule_labels
+
+        return rule_labels(ra, rb, ties="half")[0]
+    if name == "features":
+        from imap_jax.feature_judge import feature_judge_for_env
+
+        return in_jit_labels(feature_judge_for_env(env), fa, fb, ra, rb)
+    if name == "llm":
+        p, _, stats = llm.judge(fa, fb, ra, rb)
+        llm.last_stats = stats
+        return p
+    raise ValueError(f"unknown judge {name!r}; choose from rule, features, llm")
+
+
+def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m imap_jax.judge_agreement",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="protoss_5_vs_5", help="combat scenario")
+    parser.add_argument("--judges", default="rule,features",
+                        help="comma-separated, two or more of rule, features, llm")
+    parser.add_argument("--source", choices=("env", "synthetic"), default="env")
+    parser.add_argument("--envs", type=int, default=64, help="parallel envs (source env)")
+    parser.add_argument("--steps", type=int, default=400, help="steps per env (source env)")
+    parser.add_argument("--episodes", type=int, default=512, help="episodes (source synthetic)")
+    parser.add_argument("--pairs", type=int, default=512)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--margin", type=float, default=DEFAULT_MARGIN)
+    parser.add_argument("--llm-url", default=None, help="default $LLM_URL")
+    parser.add_argument("--llm-model", default=None, help="default $LLM_MODEL")
+    parser.add_argument("--llm-cache", default=None, help="JSON-lines answer cache")
+    parser.add_argument("--llm-concurrency", type=int, default=8)
+    parser.add_argument("--llm-timeout", type=float, default=60.0)
+    parser.add_argument("--serve-smollm2", action="store_true",
+                        help="start SmolLM2-135M in-process (xllamacpp) and judge with it")
+    args = parser.parse_args(argv)
+    args.judges = [j.strip() for j in args.judges.split(",") if j.strip()]
+    if len(args.judges) < 2:
+        parser.error("--judges needs at least two judges")
+    return args
+
+
+def main(argv: Optional[List[str]] = None) -> Dict[str, np.ndarray]:
+    """Run the comparison, print the report; returns the labels by judge."""
+    args = parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    start = time.monotonic()
+    if args.source == "env":
+        import envs
+
+        env = envs.make(args.env)
+        feats = env_features(env, args.envs, args.steps, args.seed)
+        origin = f"{args.envs} envs x {args.steps} steps, built-in AI mixed with random actions"
+    else:
+        env = scenario_namespace(args.env, episode_length=200)
+        feats = synthetic_features(rng, env.num_allies, env.num_enemies, args.episodes,
+                                   env.episode_length, shields=env.race == "protoss")
+        origin = "synthetic features"
+    a, b = sample_pairs(len(feats), args.pairs, rng)
+    fa, fb = feats[a], feats[b]
+    ra, rb = sparse_returns(fa), sparse_returns(fb)
+    print(f"{args.env}: {len(feats)} episodes ({origin}; win rate {np.mean(feats[:, -1]):.1%}) "
+          f"in {time.monotonic() - start:.1f} s")
+
+    server, llm = None, None
+    try:
+        if "llm" in args.judges:
+            from imap_jax.llm_judge import LLMJudge
+
+            url, model = args.llm_url, args.llm_model
+            if args.serve_smollm2:
+                from imap_jax.local_llm import LocalLlamaServer, smollm2_gguf_path
+
+                server = LocalLlamaServer(smollm2_gguf_path(), n_parallel=1)
+                url, model = server.start(), model or "smollm2-135m"
+            llm = LLMJudge.from_env(env, url=url, model=model, cache_path=args.llm_cache,
+                                    concurrency=args.llm_concurrency,
+                                    timeout_s=args.llm_timeout, on_tie="half")
+        labels = {}
+        for name in args.judges:
+            t = time.monotonic()
+            labels[name] = label_with(name, env, fa, fb, ra, rb, llm)
+            print(f"{name}: labelled {len(fa)} pairs in {time.monotonic() - t:.1f} s")
+        print(format_report(args.judges, labels, args.margin))
+        if llm is not None:
+            s = llm.last_stats
+            shown = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                              for k, v in sorted(s.items()))
+            print(f"llm ({llm.model} at {llm.url}): {shown}")
+            llm.close()
+    finally:
+        if server is not None:
+            server.stop()
+    return labels
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,82 @@
+"""The judge-agreement command: outcome tables, agreement figures, synthetic episodes, and an
+end-to-end run of features vs llm against the fake chat server."""
+import math
+import re
+
+import numpy as np
+import pytest
+
+from envs.combat import features as combat_features
+from imap_jax import judge_agreement as ja
+
+from fake_llm_server import FakeChatServer, answer
+
+
+def test_outcomes_and_agreement_on_hand_made_labels():
+    p1 = np.array([0.9, 0.1, 0.5, 0.8, 0.52, 0.2])
+    p2 = np.array([1.0, 0.0, 0.9, 0.3, 0.5, 0.45])
+    np.testing.assert_array_equal(ja.outcomes(p1), [0, 2, 1, 0, 1, 2])
+    ag = ja.agreement(p1, p2)
+    # both decisive: pairs 0, 1, 3; they agree on 0 and 1
+    assert ag["both_decisive"] == 3
+    assert ag["decisive_agreement"] == pytest.approx(2 / 3)
+    assert ag["agreement"] == pytest.approx(3 / 6)  # 0 and 1 agree, 4 is a shared tie
+    assert ag["table"].sum() == 6 and ag["table"][0, 0] == 1 and ag["table"][1, 1] == 1
+
+
+def test_agreement_counts_shared_ties():
+    p = np.array([0.5, 0.5, 1.0])
+    ag = ja.agreement(p, p)
+    assert ag["agreement"] == 1.0 and ag["decisive_agreement"] == 1.0
+    assert ag["both_decisive"] == 1
+    constant = ja.agreement(np.full(3, 0.5), p)
+    assert math.isnan(constant["correlation"])
+
+
+def test_synthetic_features_are_consistent():
+    rng = np.random.default_rng(0)
+    feats = ja.synthetic_features(rng, 5, 6, 200, max_steps=120, shields=True)
+    f = combat_features.unpack(feats, 5, 6)
+    assert feats.shape == (200, combat_features.num_features(5, 6))
+    np.testing.assert_array_equal(f["ally_deaths"], (f["ally_health"] == 0).sum(-1))
+    np.testing.assert_array_equal(f["enemy_deaths"], (f["enemy_health"] == 0).sum(-1))
+    np.testing.assert_array_equal(f["won"], f["enemy_deaths"] == 6)
+    assert np.all(f["ally_shield"] <= f["ally_health"]) and np.all(f["steps"] <= 120)
+    assert 0 < f["won"].mean() < 1  # both outcomes occur
+    np.testing.assert_array_equal(ja.sparse_returns(feats), np.where(f["won"] > 0, 1.0, -1.0))
+
+
+def test_sample_pairs_are_distinct():
+    a, b = ja.sample_pairs(3, 500, np.random.default_rng(1))
+    assert np.all(a != b) and set(a) == {0, 1, 2} and set(b) == {0, 1, 2}
+    with pytest.raises(ValueError):
+        ja.sample_pairs(1, 4, np.random.default_rng(1))
+
+
+def test_rule_never_contradicts_features_on_synthetic_episodes(capsys):
+    labels = ja.main(["--source", "synthetic", "--env", "zerg_5_vs_5", "--judges",
+                      "rule,features", "--episodes", "64", "--pairs", "300"])
+    rule, feats = ja.outcomes(labels["rule"]), ja.outcomes(labels["features"])
+    decisive = rule != 1
+    # a won episode always scores above a lost one (the win weight dominates)
+    assert decisive.any() and np.all(rule[decisive] == feats[decisive])
+    out = capsys.readouterr().out
+    assert "rule vs features: decisive agreement 100.0%" in out
+
+
+def test_features_vs_llm_end_to_end_with_a_fake_server(capsys):
+    def sensible(body):
+        prompt = body["messages"][0]["content"]
+        first, second = [float(x) for x in re.findall(
+            r"Total Remaining Health of Allies : ([0-9.]+)", prompt)]
+        return answer("#1" if first >= second else "#2")
+
+    with FakeChatServer(sensible) as server:
+        labels = ja.main(["--source", "synthetic", "--env", "terran_5_vs_5", "--judges",
+                          "features,llm", "--episodes", "16", "--pairs", "6",
+                          "--llm-url", server.url, "--llm-model", "fake"])
+    assert labels["llm"].shape == (6,)
+    assert set(np.unique(labels["llm"])) <= {0.0, 0.5, 1.0}
+    out = capsys.readouterr().out
+    assert "features vs llm: decisive agreement" in out
+    assert re.search(r"llm \(fake at .*\): .*llm_labels 6", out)
