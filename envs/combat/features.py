@@ -64,3 +64,19 @@ def unpack(features, n_allies: int, n_enemies: int) -> Dict[str, object]:
         out[field] = features[..., start]
         start += 1
     return out
+
+
+def pack(ally_type, ally_health, ally_shield, enemy_type, enemy_health, enemy_shield,
+         ally_deaths, enemy_deaths, steps, won):
+    """Inverse of `unpack` for one episode: `[n]`/`[m]` arrays and `[]` scalars -> `[F]` float32.
+
+    Uses jax.numpy, so it runs inside jit (the combat env calls it every step).
+    """
+    import jax.numpy as jnp
+
+    rows = [ally_type, ally_health, ally_shield, enemy_type, enemy_health, enemy_shield]
+    scalars = [ally_deaths, enemy_deaths, steps, won]
+    return jnp.concatenate(
+        [jnp.asarray(r, jnp.float32).reshape(-1) for r in rows]
+        + [jnp.asarray(s, jnp.float32).reshape(1) for s in scalars]
+    )
