@@ -10,8 +10,8 @@ time, plus its one-hot id; the critic sees both positions, the target and the ti
     sparse reward  the episode's dense return, paid at the step that ends the episode
 
 `toy_continuous`: agent 0 moves by `STEP * (tanh(a_00) + tanh(a_01)) / 2` (two action entries),
-agent 1 by `STEP * tanh(a_10)` (one entry; its second is padding), so the padded-action path is
-exercised. `toy_discrete`: actions {0: left, 1: stay, 2: right}; moving past the wall is masked in
+every other agent by `STEP * tanh(a_i0)` (one entry; the second is padding), so the padded-action
+path is exercised. `num_agents` (default 2) may be 1 (e.g. to compare advantage streams). `toy_discrete`: actions {0: left, 1: stay, 2: right}; moving past the wall is masked in
 `avail_actions`. Features: `[final_error, length / episode_length]`.
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ from envs.core import EnvState, agent_ids, unknown_name, update_episode_metrics
 NAMES: Tuple[str, ...] = ("toy_continuous", "toy_discrete")
 ALIASES = {}
 
-NUM_AGENTS = 2
+DEFAULT_NUM_AGENTS = 2
 POS_LIMIT = 2.0
 STEP = 0.25
 SUCCESS_RADIUS = 0.05
@@ -38,26 +38,30 @@ LOCAL_OBS = 3  # own position, team error, time fraction
 class ToyEnv:
     """Two-agent line task; see the module docstring."""
 
-    num_agents = NUM_AGENTS
     num_features = 2
     feature_names = ("final_error", "length_fraction")
 
-    def __init__(self, name: str, reward: str = "dense", episode_length: int = DEFAULT_EPISODE_LENGTH):
+    def __init__(self, name: str, reward: str = "dense", episode_length: int = DEFAULT_EPISODE_LENGTH,
+                 num_agents: int = DEFAULT_NUM_AGENTS):
         if name not in NAMES:
             raise unknown_name("toy task", name, NAMES)
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be 'dense' or 'sparse', got {reward!r}")
+        if num_agents < 1:
+            raise ValueError(f"num_agents must be >= 1, got {num_agents}")
         self.name = name
+        self.num_agents = int(num_agents)
         self.reward_mode = reward
         self.episode_length = int(episode_length)
         self.discrete = name == "toy_discrete"
-        self.obs_size = LOCAL_OBS + NUM_AGENTS
-        self.obs_sizes = (self.obs_size,) * NUM_AGENTS
-        self.state_size = NUM_AGENTS + 2
+        n = self.num_agents
+        self.obs_size = LOCAL_OBS + n
+        self.obs_sizes = (self.obs_size,) * n
+        self.state_size = n + 2
         if self.discrete:
-            self.action_size, self.action_sizes, self.num_actions = 1, (1, 1), NUM_ACTIONS_DISCRETE
+            self.action_size, self.action_sizes, self.num_actions = 1, (1,) * n, NUM_ACTIONS_DISCRETE
         else:
-            self.action_size, self.action_sizes, self.num_actions = 2, (2, 1), 2
+            self.action_size, self.action_sizes, self.num_actions = 2, (2,) + (1,) * (n - 1), 2
 
     # -- private helpers ---------------------------------------------------------------------
     def _error(self, pos, target):
@@ -67,14 +71,14 @@ class ToyEnv:
         err = self._error(pos, target)
         time = t / self.episode_length
         local = jnp.stack([pos, jnp.full_like(pos, err), jnp.full_like(pos, time)], axis=1)
-        return jnp.concatenate([local, agent_ids(NUM_AGENTS)], axis=1)
+        return jnp.concatenate([local, agent_ids(self.num_agents)], axis=1)
 
     def _global(self, pos, target, t):
         return jnp.concatenate([pos, jnp.stack([target, t / self.episode_length])])
 
     def _avail(self, pos):
         if not self.discrete:
-            return jnp.ones((NUM_AGENTS, self.action_size), bool)
+            return jnp.ones((self.num_agents, self.action_size), bool)
         left = pos > -POS_LIMIT + 1e-6
         right = pos < POS_LIMIT - 1e-6
         return jnp.stack([left, jnp.ones_like(left), right], axis=1)
@@ -83,11 +87,12 @@ class ToyEnv:
         if self.discrete:
             return STEP * (actions.astype(jnp.float32) - 1.0)
         a = jnp.tanh(actions)
-        return STEP * jnp.stack([0.5 * (a[0, 0] + a[0, 1]), a[1, 0]])
+        first = 0.5 * (a[0, 0] + a[0, 1])
+        return STEP * jnp.concatenate([first[None], a[1:, 0]])
 
     def _fresh(self, key):
         key_pos, key_target = jax.random.split(key)
-        pos = jax.random.uniform(key_pos, (NUM_AGENTS,), minval=-1.0, maxval=1.0)
+        pos = jax.random.uniform(key_pos, (self.num_agents,), minval=-1.0, maxval=1.0)
         target = jax.random.uniform(key_target, (), minval=-1.0, maxval=1.0)
         return pos, target
 
@@ -137,5 +142,5 @@ class ToyEnv:
 
 
 def make(name: str, **overrides) -> ToyEnv:
-    """Build a toy task; overrides: `reward` ('dense' | 'sparse'), `episode_length`."""
+    """Build a toy task; overrides: `reward` ('dense' | 'sparse'), `episode_length`, `num_agents`."""
     return ToyEnv(name, **overrides)

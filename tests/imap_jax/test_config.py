@@ -1,0 +1,51 @@
+"""Config: overrides, family defaults, derived values, and validation errors that say what to change."""
+import pytest
+
+from imap_jax.config import Config, ConfigError, parse_overrides
+
+
+def test_defaults_follow_appendix_c_per_family():
+    mujoco = parse_overrides(["ENV=halfcheetah"])
+    assert mujoco.env == "halfcheetah_2x3"
+    assert (mujoco.lr, mujoco.minibatch_size, mujoco.hidden) == (3e-4, 512, 256)
+    assert (mujoco.gamma, mujoco.clip_eps, mujoco.gae_lambda, mujoco.epochs, mujoco.ent_coef) == (0.99, 0.2, 0.95, 10, 0.01)
+    combat = parse_overrides(["ENV=protoss_5_vs_5"])
+    assert (combat.lr, combat.minibatch_size, combat.hidden) == (5e-4, 256, 128)
+
+
+def test_overrides_are_case_insensitive_and_typed():
+    cfg = parse_overrides(["env=toy_discrete", "Algo=sparse_mappo", "TOTAL_STEPS=1e5", "SHARE_PARAMS=false",
+                           "LR=1e-3", "ENV_EPISODE_LENGTH=8", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=16"])
+    assert (cfg.env, cfg.algo, cfg.total_steps, cfg.share_params, cfg.lr) == ("toy_discrete", "sparse_mappo", 100000, False, 1e-3)
+    assert cfg.env_kwargs == {"episode_length": 8}
+    assert (cfg.batch_size, cfg.num_minibatches, cfg.num_iterations) == (64, 4, 1562)
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["ENV=halfcheeta"], "ENV=halfcheeta is unknown"),
+    (["ALGO=qmix"], "ALGO=qmix is unknown"),
+    (["NUM_ENVS=10", "ROLLOUT_LEN=10", "MINIBATCH_SIZE=512"], "MINIBATCH_SIZE=512 does not divide the batch"),
+    (["LR=-1"], "LR=-1.0 must be positive"),
+    (["ENT_COEF=-0.1"], "ENT_COEF=-0.1 must be >= 0"),
+    (["GAMMA=1.0"], "GAMMA=1.0 must be in [0, 1)"),
+    (["TOTAL_STEPS=10"], "TOTAL_STEPS=10 is below one iteration"),
+    (["LOCAL_DELTA=approx"], "LOCAL_DELTA=approx is unknown"),
+    (["TIES=coin"], "TIES=coin is unknown"),
+    (["ACTOR=gru"], "ACTOR=gru is not implemented"),
+    (["JUDGE=oracle"], "JUDGE=oracle is unknown"),
+    (["EPOCS=3"], "EPOCS is not a config key"),
+    (["LR=fast"], "LR=fast is not a number"),
+    (["SHARE_PARAMS=maybe"], "is not a boolean"),
+    (["ENV"], "is not KEY=value"),
+])
+def test_invalid_values_fail_before_compiling_with_a_sentence(args, phrase):
+    with pytest.raises(ConfigError, match=None) as err:
+        parse_overrides(args)
+    assert phrase in str(err.value)
+
+
+def test_config_is_frozen():
+    cfg = Config(env="toy_continuous")
+    with pytest.raises(Exception):
+        cfg.lr = 1.0
+    assert cfg.replace(lr=1e-3).lr == 1e-3

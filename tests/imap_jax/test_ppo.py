@@ -1,0 +1,62 @@
+"""PPO pieces against hand-computed values, and Proposition 4.3 with jax.grad."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imap_jax import ppo
+
+
+def test_clipped_surrogate_hand_computed():
+    logp_old = jnp.zeros(4)
+    logp = jnp.log(jnp.array([1.5, 0.5, 1.1, 0.7]))
+    adv = jnp.array([1.0, -1.0, 2.0, 1.0])
+    surr, _ = ppo.clipped_surrogate(logp, logp_old, adv, 0.2)
+    np.testing.assert_allclose(surr, [1.2, -0.8, 2.2, 0.7], rtol=1e-5)
+
+
+def test_value_loss_hand_computed():
+    value, old, target = jnp.array([1.0, 0.0]), jnp.array([0.0, 0.0]), jnp.array([0.0, 1.0])
+    # sample 0: unclipped err 1, clipped value 0.2 -> err 0.04; max = 1. sample 1: err 1 both ways.
+    np.testing.assert_allclose(ppo.value_loss(value, old, target, 0.2), 0.5 * (1.0 + 1.0) / 2, rtol=1e-6)
+    value = jnp.array([0.5, 0.0])
+    target = jnp.array([1.0, 0.0])  # clipped prediction 0.2 is further from the target: (0.8)^2
+    np.testing.assert_allclose(ppo.value_loss(value, old, target, 0.2), 0.5 * (0.64 + 0.0) / 2, rtol=1e-5)
+
+
+def test_value_norm_running_statistics_match_numpy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(3.0, 2.0, size=50), rng.normal(-1.0, 0.5, size=30)
+    vn = ppo.value_norm_update(ppo.value_norm_update(ppo.value_norm_init(), jnp.asarray(a)), jnp.asarray(b))
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose([vn.mean, vn.var], [both.mean(), both.var()], rtol=1e-4)
+    x = jnp.asarray(both)
+    np.testing.assert_allclose(ppo.denormalize(vn, ppo.normalize(vn, x)), both, rtol=1e-4, atol=1e-5)
+
+
+def test_prop_4_3_joint_gradient_is_w_weighted_sum_of_local_gradients():
+    """One state, 2 agents with softmax policies over 3 actions; exact expectations by enumeration.
+
+    With A_tot(a) = sum_i w_i A_i(a_i) + C and a factorised joint policy,
+    grad_theta E_pi[A_tot] = (w_1 grad_theta1 E_pi1[A_1], w_2 grad_theta2 E_pi2[A_2]).
+    """
+    rng = np.random.default_rng(3)
+    k = 3
+    theta = (jnp.asarray(rng.normal(size=k)), jnp.asarray(rng.normal(size=k)))
+    a1, a2 = jnp.asarray(rng.normal(size=k)), jnp.asarray(rng.normal(size=k))
+    w, c = jnp.array([0.4, 1.7]), 0.9
+    a_tot = w[0] * a1[:, None] + w[1] * a2[None, :] + c    # [K, K]
+
+    def joint(th):
+        p1, p2 = jax.nn.softmax(th[0]), jax.nn.softmax(th[1])
+        return jnp.sum(p1[:, None] * p2[None, :] * a_tot)
+
+    def local(th_i, adv_i):
+        return jnp.sum(jax.nn.softmax(th_i) * adv_i)
+
+    g_joint = jax.grad(joint)(theta)
+    np.testing.assert_allclose(g_joint[0], w[0] * jax.grad(local)(theta[0], a1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(g_joint[1], w[1] * jax.grad(local)(theta[1], a2), rtol=1e-5, atol=1e-6)
+    # and the identity needs A_i to depend on a_i only: a cross term breaks it
+    cross = a_tot + 0.5 * jnp.outer(a1, a2)
+    g_cross = jax.grad(lambda th: jnp.sum(jax.nn.softmax(th[0])[:, None] * jax.nn.softmax(th[1])[None, :] * cross))(theta)
+    assert not np.allclose(g_cross[0], w[0] * jax.grad(local)(theta[0], a1), atol=1e-3)

@@ -1,0 +1,131 @@
+"""IPL losses against hand-computed values, the label convention, the Extreme-V minimiser, and
+Theorem 3.2 on a small synthetic MDP with Bradley-Terry (Gumbel-noise) preferences."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from imap_jax.reward_model import bt_loss, chi2_penalty, discounted_sum, extreme_v_loss
+
+
+def _log_sigmoid(x):
+    return -np.log1p(np.exp(-x))
+
+
+def test_bt_loss_hand_computed_and_label_convention():
+    logit = jnp.array([0.0, 2.0, -1.0])
+    p = jnp.array([1.0, 0.5, 0.0])
+    valid = jnp.array([True, True, False])
+    expected = (np.log(2.0) - 0.5 * (_log_sigmoid(2.0) + _log_sigmoid(-2.0))) / 2
+    np.testing.assert_allclose(bt_loss(logit, p, valid), expected, rtol=1e-6)
+    # p_a_better = 1 means the FIRST episode is preferred: a larger S(a) - S(b) lowers the loss
+    ok = jnp.array([True])
+    assert bt_loss(jnp.array([3.0]), jnp.array([1.0]), ok) < bt_loss(jnp.array([-3.0]), jnp.array([1.0]), ok)
+    assert bt_loss(jnp.array([3.0]), jnp.array([0.0]), ok) > np.log(2.0)
+
+
+def test_discounted_sum_and_chi2_hand_computed():
+    x = jnp.array([[1.0, 2.0, 3.0, 4.0]])
+    mask = jnp.array([[True, True, True, False]])
+    np.testing.assert_allclose(discounted_sum(x, mask, 0.5), [1.0 + 1.0 + 0.75], rtol=1e-6)
+    np.testing.assert_allclose(chi2_penalty(x, mask, 0.5), 0.5 * (1 + 4 + 9) / 3, rtol=1e-6)
+
+
+def test_extreme_v_loss_hand_computed():
+    q, v = jnp.array([1.0, 0.0]), jnp.zeros(2)
+    got = extreme_v_loss(q, v, jnp.array([True, True]), beta=1.0, clip=7.0)
+    np.testing.assert_allclose(got, (1.0 - 2.0 / np.e) / 2, rtol=1e-6)
+    # the clip caps z = (q - v) / beta
+    clipped = extreme_v_loss(jnp.array([100.0]), jnp.zeros(1), jnp.array([True]), beta=1.0, clip=2.0)
+    np.testing.assert_allclose(clipped, 1.0 - 2.0 * np.exp(-2.0) - np.exp(-2.0), rtol=1e-5)
+
+
+def test_extreme_v_minimiser_is_beta_logmeanexp():
+    """Discrete toy: 3 states x 4 actions, every (s, a) once; V(s) -> beta log mean_a exp(Q/beta)."""
+    beta = 0.5
+    q = jnp.array([[0.0, 1.0, 2.0, -1.0], [0.5, 0.5, 0.5, 0.5], [-2.0, 0.0, 1.5, 1.0]])
+    mask = jnp.ones(q.shape, bool)
+    tx = optax.adam(0.05)
+
+    def loss(v):
+        return extreme_v_loss(q, jnp.broadcast_to(v[:, None], q.shape), mask, beta, clip=7.0)
+
+    @jax.jit
+    def fit(v):
+        def step(carry, _):
+            v, opt = carry
+            g = jax.grad(loss)(v)
+            up, opt = tx.update(g, opt)
+            return (optax.apply_updates(v, up), opt), None
+        (v, _), _ = jax.lax.scan(step, (v, tx.init(v)), None, length=3000)
+        return v
+
+    v = fit(jnp.zeros(3))
+    expected = beta * (jax.scipy.special.logsumexp(q / beta, axis=1) - np.log(q.shape[1]))
+    np.testing.assert_allclose(v, expected, atol=2e-3)
+
+
+# -- Theorem 3.2 -----------------------------------------------------------------------------
+
+S, A, H, GAMMA = 4, 3, 6, 0.95
+
+
+def _synthetic_mdp(seed, num_traj):
+    rng = np.random.default_rng(seed)
+    true_r = rng.normal(size=(S, A))
+    trans = rng.integers(0, S, size=(S, A))  # deterministic transitions
+    states = np.zeros((num_traj, H), int)
+    actions = rng.integers(0, A, size=(num_traj, H))
+    states[:, 0] = rng.integers(0, S, size=num_traj)
+    for t in range(1, H):
+        states[:, t] = trans[states[:, t - 1], actions[:, t - 1]]
+    next_states = trans[states, actions]
+    disc = GAMMA ** np.arange(H)
+    returns = (true_r[states, actions] * disc).sum(1)
+    return states, actions, next_states, returns
+
+
+@functools.partial(jax.jit, static_argnums=(5,))
+def _fit_ipl(states, actions, next_states, pairs, labels, steps):
+    """Tabular Q(s, a), V(s) maximising the BT likelihood of implicit returns (+ a small chi^2)."""
+    tx = optax.adam(0.05)
+    mask = jnp.ones(states.shape, bool)
+
+    def implicit_returns(params):
+        q, v = params
+        r = q[states, actions] - GAMMA * v[next_states]
+        return discounted_sum(r, mask, GAMMA), r
+
+    def loss(params):
+        ret, r = implicit_returns(params)
+        logit = ret[pairs[:, 0]] - ret[pairs[:, 1]]
+        return bt_loss(logit, labels, jnp.ones(labels.shape, bool)) + chi2_penalty(r, mask, 1e-4)
+
+    def step(carry, _):
+        params, opt = carry
+        up, opt = tx.update(jax.grad(loss)(params), opt)
+        return (optax.apply_updates(params, up), opt), None
+
+    params = (jnp.zeros((S, A)), jnp.zeros(S))
+    (params, _), _ = jax.lax.scan(step, (params, tx.init(params)), None, length=steps)
+    return implicit_returns(params)[0]
+
+
+def _recovered_correlation(num_pairs, seed=0, num_traj=40):
+    states, actions, next_states, returns = _synthetic_mdp(seed, num_traj)
+    rng = np.random.default_rng(seed + 1)
+    pairs = rng.integers(0, num_traj, size=(num_pairs, 2))
+    utility = returns[pairs] + rng.gumbel(size=pairs.shape)   # BT with tau = 1
+    labels = (utility[:, 0] >= utility[:, 1]).astype(np.float32)
+    rec = _fit_ipl(jnp.asarray(states), jnp.asarray(actions), jnp.asarray(next_states),
+                   jnp.asarray(pairs), jnp.asarray(labels), 1500)
+    return float(np.corrcoef(np.asarray(rec), returns)[0, 1])
+
+
+def test_theorem_3_2_implicit_returns_match_true_returns_as_pairs_grow():
+    few = _recovered_correlation(num_pairs=20)
+    many = _recovered_correlation(num_pairs=4000)
+    assert many > 0.95, many
+    assert many > few, (few, many)

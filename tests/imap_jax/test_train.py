@@ -1,0 +1,120 @@
+"""A few jitted training iterations on the toy tasks and on halfcheetah_2x3; variant wiring;
+the host-judge path equals the fused one; imap_ga == imap with one agent of weight 1; the CLI."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imap_jax import cli, networks, preferences
+from imap_jax.config import parse_overrides
+from imap_jax.train import Trainer, make_train
+
+TINY = ["NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32", "EPOCHS=2", "HIDDEN=16", "RM_HIDDEN=16",
+        "RM_STEPS=2", "RM_PAIRS=4", "ENV_EPISODE_LENGTH=8", "CHUNK_ITERS=2"]
+ITERS = 3
+
+
+def _changed(a, b):
+    return any(not np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+ONE_AGENT = ["ENV=toy_continuous", "ENV_NUM_AGENTS=1", f"TOTAL_STEPS={ITERS * 64}"] + TINY
+
+
+@pytest.fixture(scope="module")
+def continuous():
+    """IMAP on the one-agent continuous toy, run as collect -> host labels -> learn (the split path)."""
+    trainer = Trainer(parse_overrides(ONE_AGENT + ["ALGO=imap"]))
+    collect, learn = jax.jit(trainer.collect), jax.jit(trainer.learn)
+    state0 = trainer.init(jax.random.PRNGKey(0))
+    state, history, first = state0, [], None
+    for _ in range(ITERS):
+        collected = collect(state)
+        first = first or collected
+        state, traj, pairs = collected
+        feats_a, feats_b, ret_a, ret_b = jax.device_get(preferences.pair_inputs(state.rollout.index, pairs))
+        p, valid = jax.vmap(jax.vmap(trainer.judge.fn))(feats_a, feats_b, ret_a, ret_b)  # numpy in
+        state, metrics = learn(state, traj, pairs, np.asarray(p), np.asarray(valid))
+        history.append(jax.device_get(metrics))
+    return trainer, collect, first, state0, state, history
+
+
+def test_imap_iterations_on_toy_continuous(continuous):
+    trainer, _, _, state0, state, history = continuous
+    for m in history:
+        assert all(np.isfinite(v) for k, v in m.items() if k not in ("train/episode_return", "train/episode_length"))
+    assert sum(m["train/episodes"] for m in history) >= 8          # 8-step episodes, 64 steps per iteration
+    assert history[-1]["rm/valid_pairs"] > 0 and history[-1]["rm/pref_loss"] > 0
+    assert history[-1]["adv/prop42_gap"] < 1e-3                   # exact local delta, linear mixer
+    assert _changed(state0.params.actor, state.params.actor)
+    assert _changed(state0.rm_state.params.q, state.rm_state.params.q)
+    assert _changed(state0.rm_state.params.v, state.rm_state.params.v)
+    assert int(state.iteration) == ITERS
+
+
+def test_host_labels_equal_in_jit_labels(continuous):
+    trainer, _, (state, _, pairs), _, _, _ = continuous
+    p_jit, valid_jit = jax.jit(trainer.label)(state, pairs)
+    feats_a, feats_b, ret_a, ret_b = jax.device_get(preferences.pair_inputs(state.rollout.index, pairs))
+    p, valid = jax.vmap(jax.vmap(trainer.judge.fn))(feats_a, feats_b, ret_a, ret_b)
+    np.testing.assert_array_equal(p_jit, p)
+    np.testing.assert_array_equal(valid_jit, np.logical_and(valid, pairs.usable))
+
+
+def test_imap_ga_equals_imap_with_one_agent_of_weight_one(continuous):
+    """One agent, w_1 = 1, bias 0, reward model untouched (no valid pairs): A_loc = A_tot."""
+    trainer, _, (state, traj, pairs), _, _, _ = continuous
+    w = networks.LinearMixer(1, trainer.config.mixer_eps).apply(state.rm_state.params.mixer, None)[0]
+    np.testing.assert_allclose(w, [1.0], rtol=1e-6)
+    no_labels = (jnp.full(pairs.a.shape, 0.5), jnp.zeros(pairs.a.shape, bool))
+    outs = []
+    for algo in ("imap", "imap_ga"):
+        t = trainer if algo == "imap" else Trainer(parse_overrides(ONE_AGENT + [f"ALGO={algo}"]))
+        new, _ = jax.jit(t.learn)(state, traj, pairs, *no_labels)
+        assert not _changed(state.rm_state.params, new.rm_state.params)
+        outs.append(new.params)
+    for x, y in zip(jax.tree_util.tree_leaves(outs[0]), jax.tree_util.tree_leaves(outs[1])):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_variants_choose_the_env_reward_and_streams():
+    dense = Trainer(parse_overrides(["ENV=toy_continuous", "ALGO=dense_mappo"] + TINY))
+    sparse = Trainer(parse_overrides(["ENV=toy_continuous", "ALGO=sparse_mappo"] + TINY))
+    assert dense.env.reward_mode == "dense" and sparse.env.reward_mode == "sparse"
+    assert dense.judge is None and not sparse.source.uses_preferences
+
+
+def test_halfcheetah_vmapped_seeds():
+    cfg = parse_overrides(["ENV=halfcheetah_2x3", "ALGO=imap", "SEEDS=2", "NUM_ENVS=2", "ROLLOUT_LEN=16",
+                           "MINIBATCH_SIZE=16", "EPOCHS=1", "HIDDEN=16", "RM_HIDDEN=16", "RM_STEPS=1",
+                           "RM_PAIRS=2", "ENV_EPISODE_LENGTH=16", "TOTAL_STEPS=64"])
+    keys = jax.random.split(jax.random.PRNGKey(0), cfg.seeds)
+    state, metrics = jax.jit(jax.vmap(make_train(cfg)))(keys)
+    metrics = jax.device_get(metrics)
+    assert metrics["train/episodes"].shape == (2, 2)
+    assert (metrics["train/episodes"] == 2).all()                 # 2 envs x one 16-step episode per iteration
+    assert np.isfinite(metrics["train/episode_return"]).all()
+    assert (metrics["rm/valid_pairs"][:, 1] > 0).all()
+    assert metrics["adv/prop42_gap"].max() < 1e-2
+    assert not np.allclose(metrics["train/episode_return"][0], metrics["train/episode_return"][1])
+
+
+def test_cli_train_imap_hyper_mixer_per_agent_params_on_toy_discrete(tmp_path, capsys):
+    args = ["train", "ENV=toy_discrete", "ALGO=imap", "MIXER=hyper", "SHARE_PARAMS=false", "TIES=half",
+            f"OUT_DIR={tmp_path}", "TOTAL_STEPS=192"] + TINY + ["CHUNK_ITERS=3"]
+    assert cli.main(args) == 0
+    run_dir = next(tmp_path.iterdir())
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [1, 2, 3]
+    assert all(x["rm/valid_pairs"] > 0 and np.isfinite(x["ppo/actor_loss"]) for x in lines)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["iterations"] == 3 and summary["env_steps_per_seed"] == 192
+    assert summary["final_return"] is not None
+    # per-agent parameters: a leading agent axis on every actor weight
+    trainer = Trainer(parse_overrides(args[1:]))
+    shapes = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    assert jax.tree_util.tree_leaves(shapes.params.actor)[0].shape[0] == 2
+    assert cli.main(["train", "MINIBATCH_SIZE=7"]) == 2
+    assert "does not divide" in capsys.readouterr().err
