@@ -23,6 +23,7 @@ from typing import Callable, Dict
 
 import jax.numpy as jnp
 
+from imap_jax.bt_reward_model import BTRewardModel
 from imap_jax.reward_model import IPLRewardModel, RewardOut
 
 
@@ -59,6 +60,7 @@ REWARD_SOURCES: Dict[str, Callable] = {
     "sparse": lambda env, config: EnvRewardSource(),
     "dense": lambda env, config: EnvRewardSource(),
     "implicit_ipl": IPLRewardModel,
+    "learned_bt": BTRewardModel,
 }
 
 _ALL = (
@@ -70,6 +72,10 @@ _ALL = (
             description="SparseMAPPO: MAPPO on the sparse episodic reward itself"),
     Variant("dense_mappo", "dense", "global", env_reward="dense",
             description="MAPPO on the dense reward (an upper bound the paper does not report)"),
+    Variant("sl_mappo", "learned_bt", "global",
+            description="SL-MAPPO: BT reward-model ensemble's per-step reward, global advantage"),
+    Variant("online_ipl", "implicit_ipl", "global", policy_loss="awbc",
+            description="Online-IPL: IPL Q_tot/V_tot online, policies by advantage-weighted BC"),
 )
 
 VARIANTS: Dict[str, Variant] = {v.name: v for v in _ALL}

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from imap_jax.awbc import awbc_actor_loss
+
 ADV_EPS = 1e-8
 VAR_EPS = 1e-5
 
@@ -93,8 +95,8 @@ def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, config):
 
 
 # policy losses by name: `loss(log_prob [B, N], entropy [B, N], batch, config) -> (loss, metrics)`.
-# An advantage-weighted BC loss ("awbc", Online-IPL) reads `batch.q_minus_v` and registers here.
-POLICY_LOSSES: Dict[str, Callable] = {"ppo": ppo_actor_loss}
+# "awbc" (Online-IPL, `imap_jax/awbc.py`) is advantage-weighted BC on `batch.q_minus_v`.
+POLICY_LOSSES: Dict[str, Callable] = {"ppo": ppo_actor_loss, "awbc": awbc_actor_loss}
 
 
 def value_loss(value, value_old, target, clip: float):
