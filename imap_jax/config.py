@@ -83,6 +83,10 @@ class Config:
     # host loop
     chunk_iters: int = 10
     out_dir: str = "runs"
+    # checkpoints and the NaN guard (imap_jax/host.py, docs/runs.md)
+    ckpt_every: int = 10
+    ckpt_keep: int = 3
+    loss_limit: float = 1e8
 
     # derived (computed once in __post_init__)
     family: str = field(init=False, default="")
@@ -119,9 +123,10 @@ class Config:
         need(self.judge in preferences.judge_names(),
              f"JUDGE={self.judge} is unknown; choose one of {', '.join(preferences.judge_names())}.")
         for key in ("seeds", "num_envs", "rollout_len", "epochs", "minibatch_size", "hidden",
-                    "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters"):
+                    "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every", "ckpt_keep"):
             need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
-        for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip"):
+        for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
+                    "loss_limit"):
             need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
         for key in ("ent_coef", "value_coef", "chi2_coef", "value_clip"):
             need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")

@@ -1,0 +1,177 @@
+"""Evaluate a run's checkpoint with the deterministic policy: `python -m imap_jax eval RUN=<dir>`.
+
+    python -m imap_jax eval RUN=runs/halfcheetah_2x3_imap_20261213_170000 EPISODES=10
+    make eval RUN=runs/... EPISODES=10
+
+The deterministic policy takes the Gaussian mean (clipped to the action bounds, as in training)
+or the argmax over available actions. Each seed of the checkpoint plays `EPISODES` episodes in
+parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
+reward the agents were trained on) and, where the env reports it (the combat grid), `won`.
+Prints per-seed and overall mean return and win rate. For combat scenarios it also renders one
+episode of seed 0 when `envs.combat.render` is available (`RENDER=<path.gif>`).
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imap_jax.checkpoint import Checkpointer
+from imap_jax.rollout import ACTION_BOUND
+
+DEFAULT_EPISODES = 10
+WON_KEY = "won"
+RENDER_MODULE = "envs.combat.render"
+USAGE = "usage: python -m imap_jax eval RUN=<run dir> [EPISODES=10] [SEED=0] [STEP=<iteration>] [RENDER=<file>]"
+
+
+def deterministic_action(policy, actor_params, obs, avail):
+    """One env's agents: `obs [N, O], avail [N, K] -> action` (`[N]` int32 or `[N, A]` float)."""
+    if policy.discrete:
+        logits = policy.module.apply(actor_params, obs, avail)
+        return jnp.argmax(jnp.where(avail, logits, -jnp.inf), axis=-1).astype(jnp.int32)
+    mean, _ = policy.module.apply(actor_params, obs)
+    return jnp.clip(mean, -ACTION_BOUND, ACTION_BOUND)
+
+
+def make_evaluator(env, policy, episodes: int):
+    """`evaluate(actor_params, key) -> {"return": [episodes], "won": [episodes] (if reported)}`.
+
+    `episodes` envs play one episode each (at most `env.episode_length` steps); the metrics of
+    each env's first finished episode are kept. Pure; vmap it over seeds."""
+
+    def evaluate(actor_params, key):
+        states = jax.vmap(env.reset)(jax.random.split(key, episodes))
+        act = jax.vmap(lambda o, a: deterministic_action(policy, actor_params, o, a))
+        keep = {k: v for k, v in states.metrics.items() if k in ("episode_return", WON_KEY)}
+        init = (states, jnp.zeros((episodes,), bool), jax.tree_util.tree_map(jnp.zeros_like, keep))
+
+        def step(carry, _):
+            es, finished, record = carry
+            ns = jax.vmap(env.step)(es, act(es.obs, es.avail_actions))
+            first = jnp.logical_and(ns.done, jnp.logical_not(finished))
+            record = {k: jnp.where(first, ns.metrics[k], v) for k, v in record.items()}
+            return (ns, jnp.logical_or(finished, ns.done), record), None
+
+        (_, _, record), _ = jax.lax.scan(step, init, None, length=env.episode_length)
+        out = {"return": record["episode_return"]}
+        if WON_KEY in record:
+            out[WON_KEY] = record[WON_KEY]
+        return out
+
+    return evaluate
+
+
+def load_checkpoint(run_dir: Path, step: Optional[int] = None):
+    """`-> (config, trainer, TrainState with a leading seed axis, iteration)` of a run dir."""
+    from imap_jax.host import CKPT_DIR, ResumeError, config_of
+    from imap_jax.train import Trainer
+
+    config = config_of(run_dir)
+    trainer = Trainer(config)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
+    shapes = jax.eval_shape(jax.vmap(trainer.init), keys)
+    like = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    ckpt = Checkpointer(Path(run_dir) / CKPT_DIR)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise ResumeError(f"{run_dir} has no checkpoint to evaluate.")
+        state, _ = ckpt.restore(step, like)
+    finally:
+        ckpt.close()
+    state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), jax.tree_util.tree_leaves(state))
+    return config, trainer, state, int(step)
+
+
+def evaluate_params(trainer, actor_params, episodes: int, seed: int = 0) -> Dict[str, np.ndarray]:
+    """Deterministic-policy scores of every seed's actor: `{"return": [S, episodes], ...}`."""
+    evaluator = make_evaluator(trainer.env, trainer.policy, episodes)
+    num_seeds = jax.tree_util.tree_leaves(actor_params)[0].shape[0]
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_seeds)
+    return jax.device_get(jax.jit(jax.vmap(evaluator))(actor_params, keys))
+
+
+def summarize(scores: Dict[str, np.ndarray]) -> Dict[str, Any]:
+    """Per-seed and overall means (win rate in %)."""
+    out: Dict[str, Any] = {
+        "return_per_seed": [float(x) for x in np.mean(scores["return"], axis=1)],
+        "mean_return": float(np.mean(scores["return"])),
+    }
+    if WON_KEY in scores:
+        out["win_rate_per_seed"] = [float(100 * x) for x in np.mean(scores[WON_KEY], axis=1)]
+        out["win_rate"] = float(100 * np.mean(scores[WON_KEY]))
+    return out
+
+
+def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional[str]:
+    """Render one deterministic episode of a combat scenario with `envs.combat.render`, if it
+    exists; returns a message saying what was written or why nothing was."""
+    if trainer.config.family != "combat":
+        return None
+    try:
+        render = importlib.import_module(RENDER_MODULE)
+    except ImportError:
+        return f"no rendering: {RENDER_MODULE} is not available in this checkout."
+    env, policy = trainer.env, trainer.policy
+    act = jax.jit(lambda s: deterministic_action(policy, actor_params, s.obs, s.avail_actions))
+    step = jax.jit(env.step)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    states = [state]
+    for _ in range(env.episode_length):
+        state = step(state, act(state))
+        states.append(state)
+        if bool(state.done):
+            break
+    for name in ("render_episode", "save_episode", "render_gif"):
+        fn = getattr(render, name, None)
+        if fn is not None:
+            fn(env, states, str(path))
+            return f"rendered {len(states) - 1} steps to {path}"
+    return f"no rendering: {RENDER_MODULE} has none of render_episode/save_episode/render_gif."
+
+
+def _parse(args: List[str]) -> Dict[str, str]:
+    out = {}
+    for arg in args:
+        if "=" not in arg:
+            raise ValueError(f"argument {arg!r} is not KEY=value. {USAGE}")
+        key, value = arg.split("=", 1)
+        out[key.strip().lower()] = value.strip()
+    unknown = set(out) - {"run", "episodes", "seed", "step", "render"}
+    if unknown:
+        raise ValueError(f"unknown key(s) {', '.join(sorted(k.upper() for k in unknown))}. {USAGE}")
+    if "run" not in out:
+        raise ValueError(f"RUN=<run dir> is required. {USAGE}")
+    return out
+
+
+def main(args: List[str]) -> int:
+    from imap_jax.host import ResumeError
+
+    try:
+        opts = _parse(args)
+        run_dir = Path(opts["run"])
+        episodes = int(float(opts.get("episodes", DEFAULT_EPISODES)))
+        if episodes < 1:
+            raise ValueError("EPISODES must be at least 1.")
+        step = int(opts["step"]) if "step" in opts else None
+        config, trainer, state, step = load_checkpoint(run_dir, step)
+    except (ValueError, ResumeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    scores = evaluate_params(trainer, state.params.actor, episodes, int(opts.get("seed", 0)))
+    result = {"run": str(run_dir), "env": config.env, "algo": config.algo, "iteration": step,
+              "episodes_per_seed": episodes, **summarize(scores)}
+    first_actor = jax.tree_util.tree_map(lambda x: x[0], state.params.actor)
+    message = render_episode(trainer, first_actor, Path(opts.get("render", run_dir / "episode.gif")))
+    if message:
+        result["render"] = message
+    print(json.dumps(result, indent=2))
+    return 0
