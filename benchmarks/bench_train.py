@@ -1,0 +1,116 @@
+"""Throughput of the whole training loop vs the env's own rollout, and memory of vmapped seeds.
+
+    make bench-train                               # halfcheetah_2x3, IMAP defaults
+    make bench-train ENV=toy_continuous NUM_ENVS=256 ITERS=3
+    .venv/bin/python benchmarks/bench_train.py ENV=halfcheetah NUM_ENVS=64 ROLLOUT_LEN=128
+
+Measured in one run, at the same batch (NUM_ENVS x ROLLOUT_LEN):
+  env only   lax.scan of the vmapped env.step under random actions (no networks)
+  rollout    the trainer's rollout (policy sampling + episode tape writes)
+  training   whole iterations: rollout + reward model (rm_steps x Q/V steps) + advantages + PPO
+and prints env steps/s of each, the ratio env-only / training (goal: <= 2), and the compiled
+memory of `jax.jit(jax.vmap(chunk))` for MEM_SEEDS seeds (default 5): arguments + outputs + XLA
+temporaries from `compiled.memory_analysis()`, plus this process's peak RSS.
+Extra keys (besides Config keys): ITERS (timed iterations, default 2), MEM_SEEDS (default 5).
+"""
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from imap_jax.config import parse_overrides  # noqa: E402
+from imap_jax.train import Trainer  # noqa: E402
+
+BENCH_KEYS = {"iters": 2, "mem_seeds": 5}
+GIB = 2.0 ** 30
+
+
+def _split_args(argv):
+    extra, rest = dict(BENCH_KEYS), []
+    for arg in argv:
+        key = arg.split("=", 1)[0].lower()
+        if key in extra:
+            extra[key] = int(arg.split("=", 1)[1])
+        else:
+            rest.append(arg)
+    return extra, rest
+
+
+def _timed(fn, *args, repeats=1):
+    out = fn(*args)
+    jax.block_until_ready(out)          # compile + warm-up
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(*args)
+        jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeats, out
+
+
+def main(argv):
+    extra, args = _split_args(argv)
+    if not any(a.lower().startswith("env=") for a in args):
+        args = ["ENV=halfcheetah_2x3"] + args
+    cfg = parse_overrides(args)
+    trainer = Trainer(cfg)
+    env, steps = trainer.env, cfg.batch_size
+    key = jax.random.PRNGKey(0)
+    print(f"machine: {platform.machine()} {os.cpu_count()} CPUs, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(f"task {cfg.env}, algo {cfg.algo}, batch {cfg.num_envs} envs x {cfg.rollout_len} steps = {steps}; "
+          f"PPO {cfg.epochs} epochs x {cfg.num_minibatches} minibatches; RM {cfg.rm_steps} steps x {cfg.rm_pairs} pairs "
+          f"of {env.episode_length}-step episodes")
+
+    def env_only(env_state, key):
+        def step(s, k):
+            shape = (cfg.num_envs, env.num_agents) if env.discrete else (cfg.num_envs, env.num_agents, env.action_size)
+            if env.discrete:
+                logits = jnp.where(s.avail_actions, 0.0, -1e9)
+                act = jax.random.categorical(k, logits).astype(jnp.int32)
+            else:
+                act = jax.random.uniform(k, shape, minval=-1.0, maxval=1.0)
+            return jax.vmap(env.step)(s, act), None
+        s, _ = jax.lax.scan(step, env_state, jax.random.split(key, cfg.rollout_len))
+        return s
+
+    state = jax.jit(trainer.init)(key)
+    t_env, _ = _timed(jax.jit(env_only), state.rollout.env_state, key, repeats=extra["iters"])
+    rollout = jax.jit(trainer.rollout)
+    t_roll, _ = _timed(rollout, state.params.actor, state.rollout, key, repeats=extra["iters"])
+    iterate = jax.jit(trainer.iteration)
+    t0 = time.perf_counter()
+    state, _ = iterate(state)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    start = time.perf_counter()
+    for _ in range(extra["iters"]):
+        state, metrics = iterate(state)
+    jax.block_until_ready(state)
+    t_train = (time.perf_counter() - start) / extra["iters"]
+    sps = lambda t: steps / t  # noqa: E731
+    print(f"env only : {sps(t_env):10.0f} env steps/s")
+    print(f"rollout  : {sps(t_roll):10.0f} env steps/s (policy + tape)")
+    print(f"training : {sps(t_train):10.0f} env steps/s (rollout + reward model + PPO; first call incl. compile {compile_s:.0f} s)")
+    print(f"ratio env-only / training = {t_train / t_env:.2f}x (goal <= 2x); rollout / env-only = {t_roll / t_env:.2f}x")
+
+    seeds = extra["mem_seeds"]
+    keys = jax.random.split(key, seeds)
+    states = jax.eval_shape(jax.vmap(trainer.init), keys)
+    chunk = jax.jit(jax.vmap(trainer.iteration))
+    mem = chunk.lower(states).compile().memory_analysis()
+    if mem is not None:
+        total = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+        print(f"memory, {seeds} vmapped seeds, one iteration: arguments {mem.argument_size_in_bytes / GIB:.2f} GiB, "
+              f"outputs {mem.output_size_in_bytes / GIB:.2f} GiB, temporaries {mem.temp_size_in_bytes / GIB:.2f} GiB, "
+              f"total {total / GIB:.2f} GiB (goal: fits 8 GiB)")
+    print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

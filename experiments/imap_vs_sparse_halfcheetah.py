@@ -1,0 +1,84 @@
+"""IMAP vs SparseMAPPO on halfcheetah_2x3 with sparse (episodic) rewards, at equal env steps.
+
+The paper (Table: MaMuJoCo) reports 3853.6 (IMAP) vs 1824.3 (SparseMAPPO) at 10M steps. This
+script runs a reduced budget that fits this machine; both algorithms get the same env steps,
+networks, rollout and PPO settings and the same seeds (vmapped in one jit per algorithm). The
+score is the dense episode return of the episodes finished during training (the true task
+return; neither learner sees it: SparseMAPPO gets it only at the last step, IMAP only through
+preferences between episodes).
+
+    .venv/bin/python experiments/imap_vs_sparse_halfcheetah.py                 # reduced budget
+    .venv/bin/python experiments/imap_vs_sparse_halfcheetah.py TOTAL_STEPS=2e6 SEEDS=3
+    .venv/bin/python experiments/imap_vs_sparse_halfcheetah.py ALGOS=imap,sparse_mappo,dense_mappo
+
+Any Config key overrides the reduced budget below. Extra keys: ALGOS (comma list). Prints both
+curves (mean over seeds, every `chunk_iters` iterations) and a final table; writes
+`runs/imap_vs_sparse_halfcheetah_<time>/` with each run's metrics and `results.json`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from imap_jax.config import parse_overrides  # noqa: E402
+from imap_jax.train import run  # noqa: E402
+
+REDUCED_BUDGET = (
+    "ENV=halfcheetah_2x3", "SEEDS=2", "TOTAL_STEPS=400000", "NUM_ENVS=32", "ROLLOUT_LEN=125",
+    "MINIBATCH_SIZE=500", "EPOCHS=5", "HIDDEN=64", "RM_HIDDEN=64", "RM_STEPS=4", "RM_PAIRS=8",
+    "CHUNK_ITERS=10",
+)
+DEFAULT_ALGOS = ("imap", "sparse_mappo")
+FINAL_FRACTION = 0.1  # score = mean return over the last 10% of the curve
+
+
+def _final(curve):
+    if not curve:
+        return float("nan")
+    tail = max(1, int(len(curve) * FINAL_FRACTION))
+    return float(np.mean([r for _, r in curve[-tail:]]))
+
+
+def main(argv):
+    algos = DEFAULT_ALGOS
+    overrides = []
+    for arg in argv:
+        if arg.lower().startswith("algos="):
+            algos = tuple(a.strip() for a in arg.split("=", 1)[1].split(",") if a.strip())
+        else:
+            overrides.append(arg)
+    stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
+    out = Path("runs") / f"imap_vs_sparse_halfcheetah_{stamp}"
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs; budget {' '.join(REDUCED_BUDGET)} {' '.join(overrides)}")
+    results = {}
+    for algo in algos:
+        cfg = parse_overrides(list(REDUCED_BUDGET) + overrides + [f"ALGO={algo}"])
+        summary = run(cfg, run_dir=out / algo, progress=True)
+        results[algo] = summary
+        print(f"{algo}: final return {_final(summary['curve']):.1f} after {summary['env_steps_per_seed']} "
+              f"env steps per seed, {summary['wall_s']:.0f} s")
+    print("\nlearning curves (dense episode return, mean over seeds):")
+    print("env_steps  " + "  ".join(f"{a:>14}" for a in algos))
+    curves = {a: dict(results[a]["curve"]) for a in algos}
+    steps = sorted(set().union(*[set(c) for c in curves.values()]))
+    stride = max(1, len(steps) // 20)
+    for s in steps[::stride] + ([steps[-1]] if steps and steps[-1] not in steps[::stride] else []):
+        print(f"{s:>9}  " + "  ".join(f"{curves[a].get(s, float('nan')):>14.1f}" for a in algos))
+    print("\nfinal (mean of the last 10% of the curve):")
+    for a in algos:
+        print(f"  {a:>14}: {_final(results[a]['curve']):8.1f}")
+    (out / "results.json").write_text(json.dumps(
+        {a: {"final": _final(r["curve"]), **r} for a, r in results.items()}, indent=2))
+    print(f"wrote {out / 'results.json'}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
