@@ -38,6 +38,23 @@ eval: $(STAMP)
 bench-envs: $(STAMP)
 	$(PY) benchmarks/bench_envs.py $(OVERRIDES)
 
+# Combat grid: speed beside JaxMARL's SMAX (in its own venv, requirements/bench.txt), and a
+# rendered episode: make render-combat SCENARIO=zerg_5_vs_5 OUT=zerg.gif
+BENCH_VENV := .venv-bench
+BENCH_STAMP := $(BENCH_VENV)/.stamp
+.PHONY: render-combat
+
+$(BENCH_STAMP): requirements/bench.txt
+	test -x $(BENCH_VENV)/bin/python || $(PYTHON) -m venv $(BENCH_VENV)
+	$(BENCH_VENV)/bin/python -m pip install --quiet -r requirements/bench.txt
+	touch $(BENCH_STAMP)
+
+bench-combat: $(STAMP) $(BENCH_STAMP)
+	$(PY) benchmarks/bench_combat.py $(filter-out SCENARIO=% OUT=%,$(OVERRIDES))
+
+render-combat: $(STAMP)
+	$(PY) -m envs.combat.render $(or $(SCENARIO),protoss_5_vs_5) $(or $(OUT),combat.gif)
+
 bench-train: $(STAMP)
 	$(PY) benchmarks/bench_train.py $(OVERRIDES)
 
