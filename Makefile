@@ -11,7 +11,7 @@ STAMP := $(VENV)/.stamp
 export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
 OVERRIDES := $(MAKEOVERRIDES)
 
-.PHONY: venv test test-fast train sweep eval bench-envs bench-combat bench-train clean
+.PHONY: venv test test-fast train sweep eval bench-envs bench-combat bench-train exp-mamujoco exp-combat exp-ablation exp-judges clean
 
 venv: $(STAMP)
 
@@ -34,6 +34,10 @@ sweep: $(STAMP)
 
 eval: $(STAMP)
 	$(PY) -m imap_jax eval $(OVERRIDES)
+
+# experiments/run.py: one command per paper table; BUDGET=reduced (default) or BUDGET=full
+exp-mamujoco exp-combat exp-ablation exp-judges: $(STAMP)
+	$(PY) -m experiments.run $(patsubst exp-%,%,$@) $(OVERRIDES)
 
 bench-envs: $(STAMP)
 	$(PY) benchmarks/bench_envs.py $(OVERRIDES)

@@ -1,0 +1,276 @@
+"""One command per paper result: `python -m experiments.run NAME BUDGET=reduced|full [KEY=value ...]`.
+
+    make exp-mamujoco BUDGET=reduced ENVS=halfcheetah_2x3     # MaMuJoCo table (4 tasks x variants)
+    make exp-combat   BUDGET=reduced                          # combat table (9 scenarios x variants)
+    make exp-ablation BUDGET=reduced                          # ablation 1: imap (LA) vs imap_ga (GA)
+    make exp-judges   BUDGET=reduced                          # JUDGE=rule vs features vs llm, 5v5
+
+Experiments (`EXPERIMENTS`): each is a list of tasks and a list of entries (a label and the Config
+overrides that make it, e.g. `imap_llm` = `ALGO=imap JUDGE=llm`). For every task and entry the
+seeds train vmapped in one compiled call through the trusted host loop (`imap_jax.host.run`:
+checkpoints, NaN stop, metrics.jsonl, TensorBoard), each in its own run directory under
+`<OUT>/<name>_<budget>/runs/`. After every chunk of iterations the current policy of every
+seed is scored by the deterministic policy (`imap_jax.evaluate`) on `EVAL_EPISODES` episodes:
+that is the learning curve, and its last point is the final score (MaMuJoCo: total episode
+reward; combat: win rate in %). After each (task, entry) `results.json` is rewritten and
+`experiments/report.py` makes `table.md` (mean +- std, rliable IQM with 95% CI, the paper's
+numbers beside), `curves.png` and `boxes.png`. Entries already in results.json are skipped, so a
+killed experiment continues where it stopped (`RESTART=true` starts over).
+
+Budgets: `full` is the paper's (10M env steps, 5 seeds, Appendix C hyperparameters); `reduced`
+finishes in minutes per entry on a laptop CPU (2 seeds, small batches: a smoke-scale result, not
+the paper's). Options: `ENVS=a,b` and `ALGOS=label,label` subsets; `SEEDS`, `EVAL_EPISODES`,
+`OUT`; any other `KEY=value` is a Config override applied on top of the budget.
+`JUDGE=llm` entries need `LLM_URL` (an OpenAI-compatible server, docs/judges.md) and are skipped
+with a message when it is unset.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import jax
+import numpy as np
+
+from experiments import paper, report
+
+MAMUJOCO_TASKS = ("halfcheetah_2x3", "hopper_3x1", "swimmer_2x1", "reacher_2x1")
+COMBAT_SCENARIOS = tuple(f"{race}_{size}" for race in ("protoss", "terran", "zerg")
+                         for size in ("5_vs_5", "10_vs_10", "10_vs_11"))
+FIVE_VS_FIVE = tuple(s for s in COMBAT_SCENARIOS if s.endswith("_5_vs_5"))
+LLM_URL_VAR = "LLM_URL"
+
+Entry = Tuple[str, Tuple[str, ...]]   # (label, Config overrides)
+BASELINES: Tuple[Entry, ...] = (
+    ("sparse_mappo", ("ALGO=sparse_mappo",)),
+    ("online_ipl", ("ALGO=online_ipl",)),
+    ("sl_mappo", ("ALGO=sl_mappo",)),
+)
+IMAP = ("imap", ("ALGO=imap", "JUDGE=rule"))
+IMAP_LLM = ("imap_llm", ("ALGO=imap", "JUDGE=llm"))
+IMAP_GA = ("imap_ga", ("ALGO=imap_ga", "JUDGE=rule"))
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    tasks: Tuple[str, ...]
+    entries: Tuple[Entry, ...]
+    description: str
+
+
+EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
+    Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP,),
+               "Table 'Performance on MAMuJoCo tasks' (total episode reward)"),
+    Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_LLM),
+               "Table 'Performance comparison on SMACv2 scenarios' (win rate %)"),
+    Experiment("ablation", MAMUJOCO_TASKS + COMBAT_SCENARIOS, (IMAP_GA, IMAP),
+               "Ablation 1: IMAP-GA (one global advantage) vs IMAP-LA (dual streams)"),
+    Experiment("judges", FIVE_VS_FIVE,
+               (("imap_rule", ("ALGO=imap", "JUDGE=rule")), ("imap_features", ("ALGO=imap", "JUDGE=features")),
+                IMAP_LLM),
+               "Preference judges on the 5v5 scenarios: rule vs features vs llm (win rate %)"),
+)}
+
+# Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds).
+FULL = {"continuous": (), "combat": ()}
+FULL_SEEDS, FULL_EVAL_EPISODES, FULL_STEPS = 5, 32, 10_000_000
+REDUCED = {
+    # 8 envs x 256 steps: each env finishes a 1000-step episode every ~4 iterations
+    "continuous": ("TOTAL_STEPS=40960", "NUM_ENVS=8", "ROLLOUT_LEN=256", "EPOCHS=5", "CHUNK_ITERS=5",
+                   "CKPT_EVERY=20"),
+    # 16 envs x 64 steps of <= 100-step battles
+    "combat": ("TOTAL_STEPS=20480", "NUM_ENVS=16", "ROLLOUT_LEN=64", "EPOCHS=5", "CHUNK_ITERS=5",
+               "CKPT_EVERY=20"),
+}
+REDUCED_SEEDS, REDUCED_EVAL_EPISODES = 2, 8
+EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "restart")
+
+
+def family_of(task: str) -> str:
+    return "combat" if task in COMBAT_SCENARIOS else "continuous"
+
+
+def machine() -> str:
+    """The accelerator and core count, without host names."""
+    devices = jax.local_devices()
+    return (f"{devices[0].platform.upper()} ({devices[0].device_kind}) x{len(devices)}, "
+            f"{os.cpu_count()} CPU cores, {platform.system()} {platform.machine()}, jax {jax.__version__}")
+
+
+def parse(args: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
+    """Split `KEY=value` args into experiment options and Config overrides."""
+    opts, overrides = {}, []
+    for arg in args:
+        if "=" not in arg:
+            raise SystemExit(f"argument {arg!r} is not KEY=value")
+        key, value = arg.split("=", 1)
+        if key.strip().lower() in EXPERIMENT_KEYS:
+            opts[key.strip().lower()] = value.strip()
+        else:
+            overrides.append(arg)
+    budget = opts.setdefault("budget", "reduced")
+    if budget not in ("reduced", "full"):
+        raise SystemExit(f"BUDGET={budget} is unknown; use reduced or full.")
+    return opts, overrides
+
+
+def _budget_overrides(budget: str, task: str, seeds: int) -> List[str]:
+    if budget == "full":
+        return [f"TOTAL_STEPS={FULL_STEPS}", f"SEEDS={seeds}", *FULL[family_of(task)]]
+    return [f"SEEDS={seeds}", *REDUCED[family_of(task)]]
+
+
+def score_of(scores: Dict[str, np.ndarray], family: str) -> np.ndarray:
+    """`[S]` per-seed score: mean return (MaMuJoCo) or win rate in % (combat)."""
+    from imap_jax.evaluate import WON_KEY
+
+    if family == "combat" and WON_KEY in scores:
+        return 100.0 * np.mean(scores[WON_KEY], axis=1)
+    return np.mean(scores["return"], axis=1)
+
+
+def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
+                eval_episodes: int) -> List[Dict[str, object]]:
+    """Train every seed of one (task, entry); `-> one results row per seed`."""
+    from imap_jax import host
+    from imap_jax.config import parse_overrides
+    from imap_jax.evaluate import make_evaluator
+    from imap_jax.train import Trainer
+
+    config = parse_overrides([f"ENV={task}", *overrides])
+    trainer = Trainer(config)   # only its env and policy, for the evaluator
+    evaluator = jax.jit(jax.vmap(make_evaluator(trainer.env, trainer.policy, eval_episodes)))
+    eval_keys = jax.random.split(jax.random.PRNGKey(config.seed + 1), config.seeds)
+    steps: List[int] = []
+    curve: List[np.ndarray] = []
+
+    def on_chunk(state, iteration):
+        scores = jax.device_get(evaluator(state.params.actor, eval_keys))
+        steps.append(iteration * config.batch_size)
+        curve.append(score_of(scores, config.family))
+
+    resume = (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir())
+    if resume:
+        print(f"  resuming {run_dir}", flush=True)
+        config = host.config_of(run_dir)
+    summary = host.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
+    rows = [json.loads(line) for line in (run_dir / host.METRICS_FILE).read_text().splitlines()]
+    train_steps = [r["env_steps"] for r in rows]
+    train_curve = np.array([[np.nan if v is None else v for v in r[host.RETURN_KEY + "_per_seed"]]
+                            for r in rows]).T
+    if not curve:   # resumed a run that had already finished: score its final checkpoint
+        from imap_jax.evaluate import load_checkpoint
+
+        _, _, state, iteration = load_checkpoint(run_dir)
+        on_chunk(state, iteration)
+    curves = np.stack(curve, axis=1)
+    out = []
+    for s in range(config.seeds):
+        out.append({
+            "env": task, "algo": label, "seed": config.seed + s,
+            "final": float(curves[s, -1]) if curves.shape[1] else float("nan"),
+            "steps": steps, "curve": [float(x) for x in curves[s]],
+            "train_steps": train_steps,
+            "train_return": [None if np.isnan(x) else float(x) for x in train_curve[s]],
+            "wall_s": summary["wall_s"], "env_steps_per_s": summary["env_steps_per_s"],
+            "run_dir": str(run_dir),
+        })
+    return out
+
+
+def paper_table(runs: Sequence[Dict[str, object]]) -> str:
+    """Markdown: the paper's mean +- std for the tasks and labels present in `runs`."""
+    algos = list(dict.fromkeys(str(r["algo"]) for r in runs))
+    tasks = list(dict.fromkeys(str(r["env"]) for r in runs))
+    lines = ["| task | " + " | ".join(algos) + " |", "|---" * (len(algos) + 1) + "|"]
+    for task in tasks:
+        cells = []
+        for algo in algos:
+            ref = paper.paper_score(task, algo)
+            cells.append(f"{ref[0]:.1f} ± {ref[1]:.1f}" if ref else "-")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(path: Path, experiment: Experiment, opts, command: str, runs) -> None:
+    results = {"experiment": f"{experiment.name} ({experiment.description})",
+               "budget": {"name": opts["budget"], "seeds": opts["seeds"],
+                          "eval_episodes": opts["eval_episodes"], "overrides": opts["overrides"]},
+               "machine": machine(), "command": command,
+               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": runs}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1))
+    tmp.replace(path)
+    paths = report.write_report(path)
+    table = paths["table"]
+    table.write_text(table.read_text() + "\nThe paper's numbers (10M steps, 5 seeds):\n\n" + paper_table(runs))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in EXPERIMENTS:
+        print(__doc__)
+        print(f"experiments: {', '.join(EXPERIMENTS)}")
+        return 0 if not argv else 2
+    experiment = EXPERIMENTS[argv[0]]
+    opts, overrides = parse(argv[1:])
+    full = opts["budget"] == "full"
+    opts["seeds"] = int(opts.get("seeds", FULL_SEEDS if full else REDUCED_SEEDS))
+    opts["eval_episodes"] = int(opts.get("eval_episodes", FULL_EVAL_EPISODES if full else REDUCED_EVAL_EPISODES))
+    opts["overrides"] = overrides
+    tasks = opts["envs"].split(",") if "envs" in opts else list(experiment.tasks)
+    labels = dict(experiment.entries)
+    chosen = opts["algos"].split(",") if "algos" in opts else list(labels)
+    unknown = [t for t in tasks if t not in experiment.tasks] + [a for a in chosen if a not in labels]
+    if unknown:
+        print(f"error: {', '.join(unknown)} not in experiment {experiment.name} "
+              f"(tasks {', '.join(experiment.tasks)}; entries {', '.join(labels)})", file=sys.stderr)
+        return 2
+    out = Path(opts.get("out", "runs/experiments")) / f"{experiment.name}_{opts['budget']}"
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "results.json"
+    restart = opts.get("restart", "false").lower() in ("1", "true", "yes")
+    runs = [] if restart or not results_path.exists() else json.loads(results_path.read_text())["runs"]
+    command = "python -m experiments.run " + " ".join(argv)
+    from imap_jax.algorithms import VARIANTS
+
+    for task in tasks:
+        for label in chosen:
+            entry = labels[label]
+            if any(r["env"] == task and r["algo"] == label for r in runs):
+                print(f"[{experiment.name}] {task} {label}: already in {results_path}, skipped")
+                continue
+            algo = next(o.split("=", 1)[1] for o in entry if o.startswith("ALGO="))
+            if algo not in VARIANTS:
+                print(f"[{experiment.name}] {task} {label}: ALGO={algo} is not registered, skipped")
+                continue
+            if "JUDGE=llm" in entry and not os.environ.get(LLM_URL_VAR):
+                print(f"[{experiment.name}] {task} {label}: skipped, JUDGE=llm needs {LLM_URL_VAR} "
+                      f"(an OpenAI-compatible server, see docs/judges.md)")
+                continue
+            print(f"[{experiment.name}] {task} {label}: training {opts['seeds']} seeds ({opts['budget']})",
+                  flush=True)
+            cfg = [*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides]
+            rows = train_entry(task, label, cfg, out / "runs" / f"{task}_{label}", opts["eval_episodes"])
+            runs = [r for r in runs if not (r["env"] == task and r["algo"] == label)] + rows
+            finals = [r["final"] for r in rows]
+            print(f"[{experiment.name}] {task} {label}: final {np.mean(finals):.2f} ± {np.std(finals):.2f} "
+                  f"({rows[0]['wall_s']} s, {rows[0]['env_steps_per_s']} env steps/s)", flush=True)
+            write_results(results_path, experiment, opts, command, runs)
+    if runs:
+        write_results(results_path, experiment, opts, command, runs)
+        print((out / "table.md").read_text())
+    else:
+        print(f"[{experiment.name}] nothing ran.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
