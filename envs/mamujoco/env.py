@@ -89,8 +89,8 @@ class MaMuJoCoEnv:
         self.mjx_model = mjx.put_model(self.model)
         self.dt = float(self.model.opt.timestep * task.frame_skip)
         self._data0 = mjx.make_data(self.mjx_model).replace(time=jnp.zeros((), jnp.float32))
-        self._qpos0 = jnp.asarray(self.model.qpos0, jnp.float32)
-        self._qvel0 = jnp.zeros((self.model.nv,), jnp.float32)
+        self.qpos0 = jnp.asarray(self.model.qpos0, jnp.float32)
+        self.qvel0 = jnp.zeros((self.model.nv,), jnp.float32)
         self._check_bodies()
 
         agents = task.graph.partitions[partition]
@@ -139,18 +139,22 @@ class MaMuJoCoEnv:
         parts = [blocks[b].astype(jnp.float32) for b in self.task.block_names]
         return jnp.concatenate(parts + [jnp.zeros((1,), jnp.float32)])
 
-    def _observe(self, d: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+    def observe(self, d: mjx.Data) -> Tuple[jax.Array, jax.Array]:
         """`(obs [N, obs_size], global_state [state_size])` of the physics data `d`."""
         f = self._features(d)
         obs = jnp.concatenate([f[self._obs_index], agent_ids(self.num_agents)], axis=1)
         return obs, f[self._global_index]
 
-    def observe_qpos_qvel(self, qpos: jax.Array, qvel: jax.Array) -> Tuple[jax.Array, jax.Array]:
-        """Observations of a physical state (forward kinematics where the task needs it)."""
+    def data_of(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """`mjx.Data` of a physical state, with forward kinematics where observations need it."""
         d = self._data0.replace(qpos=qpos.astype(jnp.float32), qvel=qvel.astype(jnp.float32))
         if self.task.needs_kinematics:
             d = mjx.kinematics(self.mjx_model, d)
-        return self._observe(d)
+        return d
+
+    def observe_qpos_qvel(self, qpos: jax.Array, qvel: jax.Array) -> Tuple[jax.Array, jax.Array]:
+        """Observations of a physical state."""
+        return self.observe(self.data_of(qpos, qvel))
 
     # ------------------------------------------------------------------ physics
     def actions_to_ctrl(self, actions: jax.Array) -> jax.Array:
@@ -189,7 +193,7 @@ class MaMuJoCoEnv:
     def reset(self, key: jax.Array) -> EnvState:
         """A new episode with Gymnasium's reset noise."""
         key, sub = jax.random.split(key)
-        qpos, qvel = self.task.sample_reset(sub, self._qpos0, self._qvel0)
+        qpos, qvel = self.task.sample_reset(sub, self.qpos0, self.qvel0)
         return self._start(key, qpos, qvel)
 
     def reset_to(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
@@ -202,7 +206,7 @@ class MaMuJoCoEnv:
         ctrl = self.actions_to_ctrl(actions)
         d = self.physics_step(phys, ctrl)
         dense, unhealthy = self.task.reward(phys.qpos, d, ctrl, self.dt)
-        obs, gstate = self._observe(d)
+        obs, gstate = self.observe(d)
 
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         finite = finite & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(dense)

@@ -17,6 +17,8 @@ from envs.core import UnknownNameError
 BATCH = 4
 STEPS = 14
 SHORT_EPISODE = 6
+# these programs run a few small batches: XLA's lowest optimisation level halves compile time
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def rollout_fn(env):
@@ -29,7 +31,14 @@ def rollout_fn(env):
 
         return jax.lax.scan(body, state, actions)[1]
 
-    return jax.jit(run)
+    compiled = {}
+
+    def call(state, actions):
+        if "run" not in compiled:
+            compiled["run"] = jax.jit(run).lower(state, actions).compile(FAST_COMPILE)
+        return compiled["run"](state, actions)
+
+    return call
 
 
 def random_actions(env, seed, scale=1.0, steps=STEPS, batch=BATCH):

@@ -1,0 +1,194 @@
+"""Fidelity of the MJX MaMuJoCo envs against the real MaMuJoCo (gymnasium_robotics.mamujoco_v1).
+
+For every task: run the reference (MuJoCo C, float64) along a random trajectory, and from each
+of its states (qpos, qvel, solver warm start) take one step of our env with physics='faithful'
+and the same actions; compare every agent's observation (MaMuJoCo's order), the global state,
+the reward and the termination. Resets are compared too: observations for several k, and the
+reset noise's distribution. Needs the test extra (gymnasium, gymnasium-robotics).
+"""
+import filecmp
+import os
+import pathlib
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium_robotics import mamujoco_v1
+
+from envs import mamujoco
+from envs.mamujoco.env import ASSETS
+
+SCENARIO = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "swimmer": "Swimmer",
+            "reacher": "Reacher"}
+STEPS = 150
+RESET_SAMPLES = 400
+# one-step agreement from the reference's own state (float32 MJX vs float64 MuJoCo); measured
+# worst case here: HalfCheetah obs max 2.3e-4 (velocities up to ~20), reward max 4e-6.
+OBS_MEDIAN, OBS_P99, OBS_MAX = 1e-5, 1e-4, 1e-3
+REWARD_MAX = 1e-4
+# these programs run once on small batches: XLA's lowest optimisation level halves compile time
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+# HalfCheetah 6x1 shares 2x3's physics; its observations are checked on 2x3's stepped states
+ONE_STEP_TASKS = tuple(n for n in mamujoco.NAMES if n != "halfcheetah_6x1")
+
+
+def compile_once(fn, *args):
+    """`fn` compiled for `args`' shapes at a low optimisation level (tests only)."""
+    return jax.jit(fn).lower(*args).compile(FAST_COMPILE)
+
+
+def reference(name, agent_obsk=1):
+    robot, partition = name.rsplit("_", 1)
+    return mamujoco_v1.parallel_env(SCENARIO[robot], partition, agent_obsk=agent_obsk)
+
+
+def stack_actions(ma, env, acts):
+    out = np.zeros((env.num_agents, env.action_size))
+    for i, agent in enumerate(ma.possible_agents):
+        out[i, : len(acts[agent])] = acts[agent]
+    return out
+
+
+def native_trajectory(name, steps=STEPS, seed=0):
+    """States, actions and the reference's step outputs along a random trajectory."""
+    ma = reference(name)
+    env = mamujoco.make(name, physics="faithful")
+    sa = ma.single_agent_env.unwrapped
+    rng = np.random.default_rng(seed)
+    ma.reset(seed=seed)
+    rec = {k: [] for k in ("qpos", "qvel", "warm", "act", "obs", "state", "reward", "term",
+                           "obs_6x1")}
+    ma6 = reference("halfcheetah_6x1") if name == "halfcheetah_2x3" else None
+    for t in range(steps):
+        acts = {a: rng.uniform(-1, 1, ma.action_space(a).shape) for a in ma.possible_agents}
+        rec["qpos"].append(sa.data.qpos.copy())
+        rec["qvel"].append(sa.data.qvel.copy())
+        rec["warm"].append(sa.data.qacc_warmstart.copy())
+        rec["act"].append(stack_actions(ma, env, acts))
+        obs, rew, term, trunc, _ = ma.step(acts)
+        rec["obs"].append([obs[a] for a in ma.possible_agents])
+        rec["state"].append(ma.state())
+        rec["reward"].append(rew["agent_0"])
+        rec["term"].append(term["agent_0"])
+        if ma6 is not None:
+            ma6.single_agent_env.unwrapped.set_state(sa.data.qpos, sa.data.qvel)
+            obs6 = ma6._get_obs()
+            rec["obs_6x1"].append([obs6[a] for a in ma6.possible_agents])
+        if term["agent_0"] or trunc["agent_0"]:
+            ma.reset(seed=seed + t + 1)
+    ma.close()
+    return env, rec
+
+
+@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
+def one_step(request):
+    """Our faithful env's one step from each reference state, beside the reference."""
+    env, rec = native_trajectory(request.param)
+
+    def step_from(qpos, qvel, warm, act):
+        state = env.reset_to(jax.random.PRNGKey(0), qpos, qvel)
+        state = state.replace(internal=state.internal.replace(warmstart=warm))
+        return env.step(state, act)
+
+    args = [jnp.asarray(np.array(rec[k]), jnp.float32) for k in ("qpos", "qvel", "warm", "act")]
+    out = jax.device_get(compile_once(jax.vmap(step_from), *args)(*args))
+    return request.param, env, rec, out
+
+
+def assert_close(err, what):
+    err = np.abs(err)
+    assert np.median(err) < OBS_MEDIAN, (what, np.median(err))
+    assert np.quantile(err, 0.99) < OBS_P99, (what, np.quantile(err, 0.99))
+    assert err.max() < OBS_MAX, (what, err.max())
+
+
+def test_one_step_matches_mamujoco(one_step):
+    name, env, rec, out = one_step
+    for i in range(env.num_agents):
+        ref = np.array([o[i] for o in rec["obs"]])
+        assert ref.shape[1] == env.obs_sizes[i]
+        assert_close(out.final_obs[:, i, : env.obs_sizes[i]] - ref, f"{name} agent {i} obs")
+    assert_close(out.final_global_state - np.array(rec["state"]), f"{name} global state")
+    reward_err = np.abs(out.metrics["episode_return"] - np.array(rec["reward"]))
+    assert reward_err.max() < REWARD_MAX, (name, reward_err.max())
+    np.testing.assert_array_equal(out.terminated, np.array(rec["term"]))
+    assert not out.truncated.any() and not out.metrics["nan_reset"].any()
+
+
+def test_only_hopper_terminates_and_its_falls_are_exercised(one_step):
+    name, _, rec, out = one_step
+    falls = int(np.sum(rec["term"]))
+    if name.startswith("hopper"):
+        # terminal steps pay no alive bonus: the reward comparison above includes them
+        assert 0 < falls < STEPS // 10, "a random hopper should fall a few times"
+    else:
+        assert falls == 0 and not out.terminated.any()
+
+
+def test_halfcheetah_6x1_observes_the_stepped_state(one_step):
+    name, env, rec, out = one_step
+    if name != "halfcheetah_2x3":
+        return
+    env6 = mamujoco.make("halfcheetah_6x1", physics="faithful")
+    obs6, gstate6 = jax.vmap(env6.observe_qpos_qvel)(out.internal.qpos, out.internal.qvel)
+    for i in range(env6.num_agents):
+        ref = np.array([o[i] for o in rec["obs_6x1"]])
+        assert_close(np.asarray(obs6)[:, i, : env6.obs_sizes[i]] - ref, f"6x1 agent {i} obs")
+    np.testing.assert_array_equal(gstate6, out.final_global_state)
+
+
+@pytest.mark.parametrize("name", mamujoco.NAMES)
+def test_reset_observations_match_for_every_k(name):
+    base = mamujoco.make(name, physics="faithful")
+    ma = reference(name)
+    ma.reset(seed=7)
+    data = ma.single_agent_env.unwrapped.data
+    qpos, qvel = data.qpos.copy(), data.qvel.copy()
+    ma.close()
+    d = compile_once(base.data_of, qpos.astype(np.float32), qvel.astype(np.float32))(qpos, qvel)
+    for agent_obsk in (0, 1, 2, 3):
+        ma = reference(name, agent_obsk)
+        obs, _ = ma.reset(seed=7)
+        env = mamujoco.make(name, agent_obsk=agent_obsk)
+        ours, gstate = env.observe(d)
+        for i, agent in enumerate(ma.possible_agents):
+            assert env.obs_sizes[i] == ma.observation_space(agent).shape[0], (agent_obsk, i)
+            np.testing.assert_allclose(ours[i, : env.obs_sizes[i]], obs[agent], atol=1e-6)
+            np.testing.assert_array_equal(ours[i, env.obs_sizes[i]: max(env.obs_sizes)], 0.0)
+        np.testing.assert_allclose(gstate, ma.state(), atol=1e-6)
+        assert env.action_sizes == tuple(ma.action_space(a).shape[0] for a in ma.possible_agents)
+        ma.close()
+
+
+@pytest.mark.parametrize("name", ["halfcheetah_2x3", "hopper_3x1", "swimmer_2x1", "reacher_2x1"])
+def test_reset_noise_matches_gymnasium(name):
+    ma = reference(name)
+    sa = ma.single_agent_env.unwrapped
+    ref_q, ref_v = [], []
+    for seed in range(RESET_SAMPLES):
+        ma.reset(seed=seed)
+        ref_q.append(sa.data.qpos.copy())
+        ref_v.append(sa.data.qvel.copy())
+    ma.close()
+    env = mamujoco.make(name)
+    keys = jax.random.split(jax.random.PRNGKey(0), RESET_SAMPLES)
+    qpos, qvel = jax.vmap(env.task.sample_reset, (0, None, None))(keys, env.qpos0, env.qvel0)
+    np.testing.assert_allclose(env.qpos0, sa.init_qpos, atol=1e-7)
+    np.testing.assert_allclose(env.qvel0, sa.init_qvel, atol=1e-7)
+    for ours, ref in ((qpos, np.array(ref_q)), (qvel, np.array(ref_v))):
+        ours = np.asarray(ours)
+        # same centre and spread, per coordinate (uniform / normal noise of the -v5 envs)
+        np.testing.assert_allclose(ours.std(0), ref.std(0), rtol=0.2, atol=1e-6)
+        np.testing.assert_allclose(ours.mean(0), ref.mean(0), atol=0.2 * ref.std(0).max() + 1e-6)
+        spread = 3 * ref.std(0) + 1e-6
+        assert np.all(ours.min(0) >= ref.min(0) - spread) and np.all(ours.max(0) <= ref.max(0) + spread)
+    if name == "reacher_2x1":  # the goal lies in the disc of radius 0.2
+        assert np.all(np.linalg.norm(np.asarray(qpos)[:, -2:], axis=1) < 0.2)
+
+
+def test_assets_are_gymnasiums_models():
+    upstream = pathlib.Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets"
+    for task in mamujoco.tasks.TASKS.values():
+        assert filecmp.cmp(os.path.join(ASSETS, task.xml), upstream / task.xml, shallow=False)
