@@ -141,11 +141,10 @@ class CombatEnv:
         width = self.num_actions - E.NUM_NON_TARGET
         targets = (jnp.pad(attack, ((0, 0), (0, width - m)))
                    | jnp.pad(heal, ((0, 0), (0, width - n))))
-        me = alive[:n, None]
         live = jnp.concatenate([jnp.zeros((n, 1), bool), jnp.ones((n, 1), bool), moves, targets],
                                axis=-1)
         dead = jnp.zeros_like(live).at[:, E.ACTION_NOOP].set(True)
-        return jnp.where(me, live & me, dead)
+        return jnp.where(alive[:n, None], live, dead)
 
     def observe(self, units: E.Units, avail: jax.Array) -> jax.Array:
         """`[n, obs_size]` observations (layout in the module docstring)."""
@@ -163,13 +162,13 @@ class CombatEnv:
             feats = jnp.concatenate(
                 [first, dist / sight, delta / sight,
                  jnp.broadcast_to(others_block[None], (n,) + others_block.shape)], axis=-1)
-            return jnp.where(seen, feats, 0.0), seen
+            return jnp.where(seen, feats, 0.0)
 
         heals = jnp.asarray(self.table.is_healer)[t]
         attackable = (avail[:, E.NUM_NON_TARGET:E.NUM_NON_TARGET + m] & ~heals[:, None])
-        enemy, _ = rel(units.pos[n:], alive[n:], block[n:],
+        enemy = rel(units.pos[n:], alive[n:], block[n:],
                        attackable[..., None].astype(jnp.float32))
-        ally_all, _ = rel(units.pos[:n], alive[:n], block[:n], jnp.ones((n, n, 1)))
+        ally_all = rel(units.pos[:n], alive[:n], block[:n], jnp.ones((n, n, 1)))
         ally = jnp.take_along_axis(ally_all, jnp.asarray(self._others)[..., None], axis=1)
         own_pos = units.pos[:n] / U.MAP_SIZE
         health_shield = block[:n, :self._health_bits]
