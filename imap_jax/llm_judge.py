@@ -101,12 +101,13 @@ class ScenarioInfo:
 
 def summarize(features: np.ndarray, scenario: ScenarioInfo) -> Dict[str, object]:
     """Rounded, JSON-able summary of one episode's terminal features `[F]` (what the prompt shows
-    and what the cache key hashes)."""
-    f = combat_features.unpack(np.asarray(features, np.float64), scenario.n_allies,
-                               scenario.n_enemies)
+    and what the cache key hashes). Non-finite entries read as 0, type indices are clipped."""
+    clean = np.nan_to_num(np.asarray(features, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    f = combat_features.unpack(clean, scenario.n_allies, scenario.n_enemies)
+    last_type = len(scenario.unit_type_names) - 1
 
     def types(values):
-        return [scenario.unit_type_names[int(round(v))] for v in values]
+        return [scenario.unit_type_names[int(np.clip(round(v), 0, last_type))] for v in values]
 
     def fractions(values):
         return [round(float(v), 3) for v in values]
@@ -566,7 +567,8 @@ class LLMJudge:
           returns_a, returns_b: `[P]` episodic returns (for the rule fallback).
         Returns:
           p `[P]` float32 probability that a is better, valid `[P]` bool, and stats: counts of
-          pairs, llm_labels, fallbacks, ties, one_order, prompts, cache_hits, http_calls,
+          pairs, llm_labels, fallbacks, ties, one_order, empty (a side with 0 steps: an
+          unfilled buffer slot, never sent), prompts, cache_hits, http_calls,
           retries, error_* kinds, plus cache_hit_rate, latency_mean_s (per answered request)
           and wall_s.
         """
@@ -587,8 +589,11 @@ class LLMJudge:
 
         # unique prompts: key -> (first summary, second summary)
         wanted: Dict[str, Tuple[dict, dict]] = {}
-        pair_keys: List[List[str]] = []
+        pair_keys: List[Optional[List[str]]] = []
         for sa, sb in zip(summaries_a, summaries_b):
+            if sa["steps"] < 1 or sb["steps"] < 1:  # an empty buffer slot, not an episode
+                pair_keys.append(None)
+                continue
             keys = []
             for first, second in orders:
                 s1, s2 = (sa, sb)[first], (sa, sb)[second]
@@ -623,6 +628,10 @@ class LLMJudge:
                     latencies.append(answer.latency_s)
 
         for i, keys in enumerate(pair_keys):
+            if keys is None:
+                add("empty")
+                add("fallbacks")
+                continue
             got = []
             for (first, _), key in zip(orders, keys):
                 probs = answers.get(key)

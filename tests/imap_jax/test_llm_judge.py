@@ -266,6 +266,19 @@ def test_similar_answers_follow_the_tie_policy():
         assert p[0] == 0.5 and valid[0] and stats["llm_labels"] == 1
 
 
+def test_empty_slots_and_broken_features_never_reach_the_server_or_crash():
+    empty = np.zeros_like(GOOD)  # an unfilled episode slot: 0 steps
+    broken = GOOD.copy()
+    broken[0], broken[2] = 7.0, np.nan  # type index out of range, NaN health
+    with FakeChatServer(sensible) as server:
+        p, _, stats = make_judge(server.url).judge(*batch((empty, GOOD), (broken, BAD)))
+    assert stats["empty"] == 1 and stats["fallbacks"] == 1 and stats["llm_labels"] == 1
+    assert p[0] == 0.0  # rule: the empty slot (no win) loses to a win
+    assert len(server.requests) == 2  # only the broken-but-real pair, both orders
+    summary = llm_judge.summarize(broken, TERRAN)
+    assert summary["ally_types"][0] == "medivac" and summary["ally_health"][0] == 0.0
+
+
 def test_cache_on_disk_serves_repeated_pairs(tmp_path):
     cache = str(tmp_path / "judge_cache.jsonl")
     pairs = batch((GOOD, BAD), (MEH, BAD))
