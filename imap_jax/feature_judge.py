@@ -39,8 +39,8 @@ class FeatureWeights:
     """Weights of the terminal-feature score (see the module docstring).
 
     The win bonus dominates: it exceeds the largest lead a lost episode can have on the other
-    terms (a winner has removed all enemy health, so only the ally terms can favour the loser:
-    health 1 + shields 0.5 + deaths 0.5 = 2), so this judge agrees with the rule judge whenever
+    terms (a winner has removed all enemy health, up to surviving Medivacs, so only the ally
+    terms can favour the loser: health 1 + shields 0.5 + deaths 0.5 = 2), so this judge agrees with the rule judge whenever
     the rule is decisive and breaks the rule's ties with the prompt's criteria. Health and
     shield fractions on each side come next; deaths add to the health terms (a dead unit already
     has health 0); a short win is a tie-breaker among wins.
