@@ -55,20 +55,27 @@ def ai_actions(table: RaceTable, units: E.Units, last_actions: jax.Array, n: int
     dist_other = jnp.sqrt(jnp.sum(diff_other ** 2, axis=-1))
     dist_own = jnp.sqrt(jnp.sum(diff_own ** 2, axis=-1))
 
-    max_health = jnp.asarray(table.max_health)[t[own]]
-    not_self = ~np.eye(len(rows), dtype=bool)
-    healable = jnp.asarray(table.healable)[t[own]] & alive[own]
-    hurt = healable & (units.health[own] < max_health)
+    has_healers = bool(table.is_healer.any())
+    fighters_view = jnp.broadcast_to(alive[other], (len(rows), len(other)))
+    if has_healers:
+        # Candidates per row: enemies for fighters, hurt friends for healers; one padded width.
+        max_health = jnp.asarray(table.max_health)[t[own]]
+        not_self = ~np.eye(len(rows), dtype=bool)
+        healable = jnp.asarray(table.healable)[t[own]] & alive[own]
+        hurt = healable & (units.health[own] < max_health)
+        width = max(n, m)
 
-    # Candidates per row: enemies for fighters, hurt friends for healers; padded to one width.
-    width = max(n, m)
-    pad = lambda x, fill: jnp.pad(x, ((0, 0), (0, width - x.shape[1])), constant_values=fill)
-    cand = jnp.where(heals[:, None], pad(hurt[None, :] & not_self, False),
-                     pad(jnp.broadcast_to(alive[other], (len(rows), len(other))), False))
-    dist = jnp.where(heals[:, None], pad(dist_own, jnp.inf), pad(dist_other, jnp.inf))
-    diff = jnp.where(heals[:, None, None],
-                     jnp.pad(diff_own, ((0, 0), (0, width - len(own)), (0, 0))),
-                     jnp.pad(diff_other, ((0, 0), (0, width - len(other)), (0, 0))))
+        def pad(x, fill):
+            widths = ((0, 0), (0, width - x.shape[1])) + ((0, 0),) * (x.ndim - 2)
+            return jnp.pad(x, widths, constant_values=fill)
+
+        cand = jnp.where(heals[:, None], pad(hurt[None, :] & not_self, False),
+                         pad(fighters_view, False))
+        dist = jnp.where(heals[:, None], pad(dist_own, jnp.inf), pad(dist_other, jnp.inf))
+        diff = jnp.where(heals[:, None, None], pad(diff_own, 0.0), pad(diff_other, 0.0))
+    else:
+        width = len(other)
+        cand, dist, diff = fighters_view, dist_other, diff_other
 
     in_range = cand & (dist <= shoot[:, None])
     prev = last_actions[rows] - E.NUM_NON_TARGET
@@ -82,14 +89,18 @@ def ai_actions(table: RaceTable, units: E.Units, last_actions: jax.Array, n: int
     has_cand = jnp.any(cand, axis=1)
     advance = toward(jnp.take_along_axis(diff, nearest[:, None, None], axis=1)[:, 0])
 
-    # Healers with nobody hurt follow the nearest living fighter.
-    friend = healable[None, :] & not_self
-    friend_dist = jnp.where(friend, dist_own, jnp.inf)
-    nearest_friend = jnp.argmin(friend_dist, axis=1)
-    closest = jnp.min(friend_dist, axis=1)
-    far = jnp.isfinite(closest) & (closest > FOLLOW_DISTANCE)
-    follow = toward(jnp.take_along_axis(diff_own, nearest_friend[:, None, None], axis=1)[:, 0])
-    idle = jnp.where(heals & far, follow, E.ACTION_STOP)
+    if has_healers:
+        # Healers with nobody hurt follow the nearest living fighter.
+        friend = healable[None, :] & not_self
+        friend_dist = jnp.where(friend, dist_own, jnp.inf)
+        nearest_friend = jnp.argmin(friend_dist, axis=1)
+        closest = jnp.min(friend_dist, axis=1)
+        far = jnp.isfinite(closest) & (closest > FOLLOW_DISTANCE)
+        follow = toward(jnp.take_along_axis(diff_own, nearest_friend[:, None, None],
+                                            axis=1)[:, 0])
+        idle = jnp.where(heals & far, follow, E.ACTION_STOP)
+    else:
+        idle = jnp.full(len(rows), E.ACTION_STOP)
 
     act = jnp.where(attack, E.NUM_NON_TARGET + attack_j, jnp.where(has_cand, advance, idle))
     return jnp.where(alive[rows], act, E.ACTION_NOOP).astype(jnp.int32)
