@@ -8,7 +8,8 @@ or the argmax over available actions. Each seed of the checkpoint plays `EPISODE
 parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
 reward the agents were trained on) and, where the env reports it (the combat grid), `won`.
 Prints per-seed and overall mean return and win rate. For combat scenarios it also renders one
-episode of seed 0 when `envs.combat.render` is available (`RENDER=<path.gif>`).
+episode of seed 0 to `<run dir>/episode.gif` (or `RENDER=<path.gif>`) with the drawing of
+`envs.combat.render`.
 """
 from __future__ import annotations
 
@@ -110,31 +111,56 @@ def summarize(scores: Dict[str, np.ndarray]) -> Dict[str, Any]:
     return out
 
 
+def _frame(internal, won) -> Dict[str, Any]:
+    """The per-step picture `envs.combat.render.draw` reads (units, attacks, step, outcome)."""
+    u = internal.units
+    return {"pos": np.asarray(u.pos), "health": np.asarray(u.health), "shield": np.asarray(u.shield),
+            "utype": np.asarray(u.utype), "fired": np.asarray(internal.fired),
+            "target": np.asarray(internal.target), "steps": int(internal.steps), "won": bool(won)}
+
+
 def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional[str]:
-    """Render one deterministic episode of a combat scenario with `envs.combat.render`, if it
-    exists; returns a message saying what was written or why nothing was."""
+    """Render one deterministic episode of a combat scenario to `path` (.gif) with
+    `envs.combat.render`'s drawing; returns what was written, or why nothing was."""
     if trainer.config.family != "combat":
         return None
     try:
         render = importlib.import_module(RENDER_MODULE)
     except ImportError:
         return f"no rendering: {RENDER_MODULE} is not available in this checkout."
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
     env, policy = trainer.env, trainer.policy
-    act = jax.jit(lambda s: deterministic_action(policy, actor_params, s.obs, s.avail_actions))
-    step = jax.jit(env.step)
+
+    @jax.jit
+    def step(state):
+        actions = deterministic_action(policy, actor_params, state.obs, state.avail_actions)
+        internal, won, terminated = env.advance(state.internal, actions)   # no auto-reset
+        return env.step(state, actions), internal, won, terminated
+
     state = jax.jit(env.reset)(jax.random.PRNGKey(seed))
-    states = [state]
+    frames = [_frame(state.internal, False)]
     for _ in range(env.episode_length):
-        state = step(state, act(state))
-        states.append(state)
-        if bool(state.done):
+        state, internal, won, terminated = step(state)
+        frames.append(_frame(internal, won))
+        if bool(terminated):
             break
-    for name in ("render_episode", "save_episode", "render_gif"):
-        fn = getattr(render, name, None)
-        if fn is not None:
-            fn(env, states, str(path))
-            return f"rendered {len(states) - 1} steps to {path}"
-    return f"no rendering: {RENDER_MODULE} has none of render_episode/save_episode/render_gif."
+    images = []
+    for f in frames:
+        fig, ax = plt.subplots(figsize=(3.6, 3.9), dpi=90)
+        render.draw(ax, env, f)
+        render.legend(ax, env)
+        fig.tight_layout()
+        images.append(Image.fromarray(render.to_image(fig)))
+        plt.close(fig)
+    path = Path(path)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=120, loop=0)
+    outcome = "won" if frames[-1]["won"] else "not won"
+    return f"rendered {len(frames) - 1} steps ({outcome}) to {path}"
 
 
 def _parse(args: List[str]) -> Dict[str, str]:
