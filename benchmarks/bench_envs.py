@@ -1,0 +1,308 @@
+"""Env throughput and physics-preset drift of the MJX MaMuJoCo envs, against peers in one run.
+
+    make bench-envs                                   # speed table, every task
+    make bench-envs TASKS=halfcheetah_2x3 BATCH=256,2048 STEPS=20
+    make bench-envs MODE=drift                        # presets' deviation from faithful / native
+    make bench-envs QUICK=1                           # one small batch, fewer repeats
+
+MODE=speed prints env steps/s (one env step = frame_skip physics steps) for
+  native   MuJoCo C `mujoco.rollout` on THREADS (default 2) threads, same model and preset
+  raw      `jit(scan(vmap(frame_skip x mjx.step)))` at the default preset, random controls
+  env      the project's env (`env.step`: obs, rewards, auto-reset, sparse bookkeeping) at the
+           default preset, and at physics='faithful'
+and the ratios env/native and env/raw (the wrapper's cost). Best of REPEATS timed calls after a
+compile call.
+
+MODE=drift compares each physics preset with native MuJoCo (float64, the XML's solver) and with
+the faithful preset: one-step reward error from the states of a native random trajectory, and
+the episode return of free-running episodes under the same actions from the same start.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx, rollout
+
+from envs import mamujoco
+from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS, load_model
+
+DEFAULTS = {
+    "MODE": "speed",
+    "TASKS": ",".join(mamujoco.NAMES),
+    "BATCH": "128,1024",
+    "STEPS": "10",
+    "REPEATS": "2",
+    "THREADS": "2",
+    "QUICK": "0",
+    "DRIFT_TASKS": "halfcheetah_2x3,hopper_3x1,swimmer_2x1,reacher_2x1",
+    "DRIFT_STATES": "200",
+    "DRIFT_EPISODES": "4",
+}
+
+
+def parse_args(argv):
+    """KEY=value arguments (as `make bench-envs KEY=value` passes them) over DEFAULTS."""
+    args = dict(DEFAULTS)
+    for item in argv:
+        key, sep, value = item.partition("=")
+        key = key.lstrip("-").upper()
+        if not sep or key not in DEFAULTS:
+            raise SystemExit(f"unknown argument {item!r}; valid keys: {', '.join(DEFAULTS)}")
+        args[key] = value
+    if args["QUICK"] == "1":
+        args.update(BATCH="128", STEPS="5", REPEATS="1", DRIFT_STATES="60", DRIFT_EPISODES="2")
+    return args
+
+
+def machine() -> str:
+    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+            f"jax {jax.__version__} on {jax.default_backend()}, mujoco {mujoco.__version__}")
+
+
+def best_time(fn, repeats):
+    """(compile+first call seconds, best of `repeats` call seconds) of `fn()`."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return first, best
+
+
+# ------------------------------------------------------------------ speed
+def native_steps_per_s(model, frame_skip, batch, steps, threads, repeats):
+    data = mujoco.MjData(model)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros((batch, mujoco.mj_stateSize(model, spec)))
+    mujoco.mj_getState(model, data, state0[0], spec)
+    state0[:] = state0[0]
+    ctrl = np.random.default_rng(0).uniform(-1, 1, (batch, steps, model.nu))
+    ctrl = np.repeat(ctrl, frame_skip, axis=1)  # hold each action for frame_skip physics steps
+    datas = [mujoco.MjData(model) for _ in range(threads)]
+    with rollout.Rollout(nthread=threads) as r:
+        _, sec = best_time(lambda: r.rollout([model] * batch, datas, state0, ctrl), repeats)
+    return batch * steps / sec
+
+
+def raw_mjx_fn(model, frame_skip, batch, steps):
+    mx = mjx.put_model(model)
+    d0 = mjx.make_data(mx).replace(time=jnp.zeros((), jnp.float32))
+
+    def env_step(d, u):
+        d = d.replace(ctrl=u)
+
+        def sub(d, _):
+            d = mjx.step(mx, d)
+            return d.replace(time=d.time.astype(jnp.float32)), None
+
+        return jax.lax.scan(sub, d, None, length=frame_skip)[0]
+
+    def run(key):
+        ds = jax.vmap(lambda _: d0)(jnp.arange(batch))
+
+        def body(ds, k):
+            u = jax.random.uniform(k, (batch, model.nu), jnp.float32, -1, 1)
+            return jax.vmap(env_step)(ds, u), None
+
+        ds, _ = jax.lax.scan(body, ds, jax.random.split(key, steps))
+        return ds.qpos
+
+    return jax.jit(run)
+
+
+def env_fn(env, batch, steps):
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k0, batch))
+
+        def body(state, k):
+            a = jax.random.uniform(k, (batch, env.num_agents, env.action_size), jnp.float32,
+                                   -1, 1)
+            return jax.vmap(env.step)(state, a), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(k1, steps))
+        return state.obs
+
+    return jax.jit(run)
+
+
+def speed(args):
+    batches = [int(b) for b in args["BATCH"].split(",")]
+    steps, repeats, threads = int(args["STEPS"]), int(args["REPEATS"]), int(args["THREADS"])
+    print(f"default preset: {DEFAULT_PHYSICS} {PHYSICS_PRESETS[DEFAULT_PHYSICS]}; "
+          f"{steps} env steps per timed call, best of {repeats}; env steps/s")
+    head = (f"{'task':16} {'batch':>6} {'native':>9} {'raw mjx':>9} {'env':>9} {'faithful':>9}"
+            f" {'env/native':>10} {'env/raw':>8} {'compile s':>9}")
+    print(head)
+    print("-" * len(head))
+    for name in args["TASKS"].split(","):
+        env = mamujoco.make(name)
+        faithful = mamujoco.make(name, physics="faithful")
+        fs = env.task.frame_skip
+        for batch in batches:
+            key = jax.random.PRNGKey(0)
+            native = native_steps_per_s(env.model, fs, batch, steps, threads, repeats)
+            c_raw, t_raw = best_time(lambda f=raw_mjx_fn(env.model, fs, batch, steps): f(key),
+                                     repeats)
+            c_env, t_env = best_time(lambda f=env_fn(env, batch, steps): f(key), repeats)
+            c_fai, t_fai = best_time(lambda f=env_fn(faithful, batch, steps): f(key), repeats)
+            raw, ours, fai = (batch * steps / t for t in (t_raw, t_env, t_fai))
+            print(f"{name:16} {batch:>6} {native:>9.0f} {raw:>9.0f} {ours:>9.0f} {fai:>9.0f}"
+                  f" {ours / native:>10.3f} {ours / raw:>8.3f} {c_env:>9.1f}", flush=True)
+
+
+# ------------------------------------------------------------------ drift
+def native_trajectory(model, task, n, seed):
+    """States (qpos, qvel, warm start) and actions along a native random trajectory."""
+    rng = np.random.default_rng(seed)
+    d = mujoco.MjData(model)
+    env = SimpleNamespace(qpos0=model.qpos0.astype(np.float32), qvel0=np.zeros(model.nv, np.float32))
+    states, acts = [], []
+    key = jax.random.PRNGKey(seed)
+    q, v = task.sample_reset(key, env.qpos0, env.qvel0)
+    d.qpos[:], d.qvel[:] = np.asarray(q), np.asarray(v)
+    mujoco.mj_forward(model, d)
+    for t in range(n):
+        a = rng.uniform(-1, 1, model.nu)
+        states.append((d.qpos.copy(), d.qvel.copy(), d.qacc_warmstart.copy()))
+        acts.append(a)
+        d.ctrl[:] = a
+        mujoco.mj_step(model, d, nstep=task.frame_skip)
+        if task.scenario == "Hopper" and not bool(_healthy_np(d)):
+            key, sub = jax.random.split(key)
+            q, v = task.sample_reset(sub, env.qpos0, env.qvel0)
+            mujoco.mj_resetData(model, d)
+            d.qpos[:], d.qvel[:] = np.asarray(q), np.asarray(v)
+            mujoco.mj_forward(model, d)
+    return states, np.array(acts)
+
+
+def _healthy_np(d):
+    from envs.mamujoco.tasks import hopper_healthy
+    return hopper_healthy(jnp.asarray(d.qpos), jnp.asarray(d.qvel))
+
+
+def native_reward(model, task, qpos, qvel, warm, ctrl):
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = qpos, qvel, warm
+    mujoco.mj_forward(model, d)
+    before = d.qpos.copy()
+    d.ctrl[:] = ctrl
+    mujoco.mj_step(model, d, nstep=task.frame_skip)
+    view = SimpleNamespace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel),
+                           xpos=jnp.asarray(d.xpos))
+    reward, unhealthy = task.reward(jnp.asarray(before), view, jnp.asarray(ctrl),
+                                    model.opt.timestep * task.frame_skip)
+    return float(reward), d
+
+
+def to_agent_actions(env, ctrl):
+    """`[..., nu]` single-agent controls -> `[..., N, action_size]` agent actions."""
+    out = np.zeros(ctrl.shape[:-1] + (env.num_agents * env.action_size,), np.float32)
+    out[..., env._act_index] = ctrl
+    return out.reshape(ctrl.shape[:-1] + (env.num_agents, env.action_size))
+
+
+def native_episode_return(model, task, qpos, qvel, ctrls, length):
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(model, d)
+    total = 0.0
+    for t in range(length):
+        before = d.qpos.copy()
+        d.ctrl[:] = ctrls[t]
+        mujoco.mj_step(model, d, nstep=task.frame_skip)
+        view = SimpleNamespace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel),
+                               xpos=jnp.asarray(d.xpos))
+        r, unhealthy = task.reward(jnp.asarray(before), view, jnp.asarray(ctrls[t]),
+                                   model.opt.timestep * task.frame_skip)
+        total += float(r)
+        if bool(unhealthy):
+            break
+    return total
+
+
+def drift(args):
+    n_states, n_eps = int(args["DRIFT_STATES"]), int(args["DRIFT_EPISODES"])
+    print(f"one-step |reward error| over {n_states} states of a native random trajectory; "
+          f"free-running episode returns over {n_eps} episodes (same start, same actions)")
+    head = (f"{'task':16} {'preset':9} {'median':>9} {'p99':>9} {'max':>9} "
+            f"{'|R-R_nat|':>10} {'|R-R_fai|':>10} {'R_native':>10}")
+    print(head)
+    print("-" * len(head))
+    for name in args["DRIFT_TASKS"].split(","):
+        base = mamujoco.make(name, physics="faithful")
+        task, native_model = base.task, base.model
+        states, acts = native_trajectory(native_model, task, n_states, seed=0)
+        ref = np.array([native_reward(native_model, task, q, v, w, a)[0]
+                        for (q, v, w), a in zip(states, acts)])
+        rng = np.random.default_rng(1)
+        length = base.episode_length
+        ep_ctrl = rng.uniform(-1, 1, (n_eps, length, native_model.nu))
+        starts = [task.sample_reset(k, base.qpos0, base.qvel0)
+                  for k in jax.random.split(jax.random.PRNGKey(2), n_eps)]
+        ep_native = np.array([native_episode_return(native_model, task, np.asarray(q),
+                                                    np.asarray(v), ep_ctrl[i], length)
+                              for i, (q, v) in enumerate(starts)])
+        returns = {}
+        for preset in PHYSICS_PRESETS:
+            env = mamujoco.make(name, physics=preset)
+
+            def one(q, v, w, a, env=env):
+                s = env.reset_to(jax.random.PRNGKey(0), q, v)
+                s = s.replace(internal=s.internal.replace(warmstart=w))
+                return env.step(s, a).metrics["episode_return"]
+
+            Q, V, W = (jnp.asarray(np.array([s[i] for s in states]), jnp.float32)
+                       for i in range(3))
+            ours = np.asarray(jax.jit(jax.vmap(one))(Q, V, W, jnp.asarray(
+                to_agent_actions(env, acts))))
+            err = np.abs(ours - ref)
+
+            def episode(q, v, actions, env=env):
+                s = env.reset_to(jax.random.PRNGKey(0), q, v)
+
+                def body(carry, a):
+                    s, ret, alive = carry
+                    s = env.step(s, a)
+                    ret = jnp.where(alive, s.metrics["episode_return"], ret)
+                    return (s, ret, alive & ~s.done), None
+
+                init = (s, jnp.zeros(()), jnp.ones((), bool))
+                return jax.lax.scan(body, init, actions)[0][1]
+
+            q0 = jnp.stack([s[0] for s in starts])
+            v0 = jnp.stack([s[1] for s in starts])
+            ep_actions = jnp.asarray(to_agent_actions(env, ep_ctrl)).swapaxes(0, 1)
+            rets = np.asarray(jax.jit(jax.vmap(episode, (0, 0, 1)))(q0, v0, ep_actions))
+            returns[preset] = rets
+            vs_fai = np.abs(rets - returns["faithful"]).mean()
+            print(f"{name:16} {preset:9} {np.median(err):>9.1e} {np.quantile(err, .99):>9.1e}"
+                  f" {err.max():>9.1e} {np.abs(rets - ep_native).mean():>10.3f}"
+                  f" {vs_fai:>10.3f} {ep_native.mean():>10.2f}", flush=True)
+
+
+def main(argv):
+    args = parse_args(argv)
+    print(f"bench_envs MODE={args['MODE']} on {machine()}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    if args["MODE"] == "speed":
+        speed(args)
+    elif args["MODE"] == "drift":
+        drift(args)
+    else:
+        raise SystemExit(f"unknown MODE {args['MODE']!r}; valid: speed, drift")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
