@@ -680,6 +680,18 @@ class LLMJudge:
         self.close()
 
 
+LOGGED_STATS = ("llm_labels", "fallbacks", "cache_hit_rate", "latency_mean_s", "wall_s",
+                "retries", "ties")
+
+
+def judge_metrics(stats: Dict[str, float], prefix: str = "judge/") -> Dict[str, float]:
+    """The stats worth a training log line, as `judge/<name>` floats (0 where absent), plus
+    `judge/fallback_rate` (fallbacks / pairs)."""
+    out = {prefix + k: float(stats.get(k, 0.0)) for k in LOGGED_STATS}
+    out[prefix + "fallback_rate"] = float(stats.get("fallbacks", 0)) / max(stats.get("pairs", 0), 1)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Registration as JUDGE=llm
 

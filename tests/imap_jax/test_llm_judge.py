@@ -316,5 +316,7 @@ def test_registered_as_judge_llm(monkeypatch, tmp_path):
     np.testing.assert_array_equal(p, [1.0, 0.5])
     np.testing.assert_array_equal(valid, [True, False])
     assert judge.fn.model == "qwen3-test" and judge.fn.last_stats["fallbacks"] == 2
+    logged = llm_judge.judge_metrics(judge.fn.last_stats)
+    assert logged["judge/fallback_rate"] == 1.0 and logged["judge/llm_labels"] == 0.0
     with pytest.raises(ValueError, match="combat env"):
         llm_judge.judge_factory(SimpleNamespace(name="halfcheetah_2x3"), config)
