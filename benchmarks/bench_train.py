@@ -11,7 +11,9 @@ Measured in one run, at the same batch (NUM_ENVS x ROLLOUT_LEN):
 and prints env steps/s of each, the ratio env-only / training (goal: <= 2), and the compiled
 memory of `jax.jit(jax.vmap(chunk))` for MEM_SEEDS seeds (default 5): arguments + outputs + XLA
 temporaries from `compiled.memory_analysis()`, plus this process's peak RSS.
-Extra keys (besides Config keys): ITERS (timed iterations, default 2), MEM_SEEDS (default 5).
+With BREAKDOWN=1 (default) a SparseMAPPO iteration is timed too, splitting the time into env,
+policy rollout, PPO and reward model. Extra keys (besides Config keys): ITERS (timed iterations,
+default 2), MEM_SEEDS (default 5), BREAKDOWN (0 or 1).
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
 
-BENCH_KEYS = {"iters": 2, "mem_seeds": 5}
+BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1}
 GIB = 2.0 ** 30
 
 
@@ -98,6 +100,13 @@ def main(argv):
     print(f"rollout  : {sps(t_roll):10.0f} env steps/s (policy + tape)")
     print(f"training : {sps(t_train):10.0f} env steps/s (rollout + reward model + PPO; first call incl. compile {compile_s:.0f} s)")
     print(f"ratio env-only / training = {t_train / t_env:.2f}x (goal <= 2x); rollout / env-only = {t_roll / t_env:.2f}x")
+    if extra["breakdown"] and trainer.source.uses_preferences:
+        plain = Trainer(cfg.replace(algo="sparse_mappo"))
+        iterate_plain = jax.jit(plain.iteration)
+        t_plain, _ = _timed(iterate_plain, jax.jit(plain.init)(key), repeats=extra["iters"])
+        print(f"breakdown per iteration: env {t_env:.2f} s, rollout {t_roll:.2f} s, "
+              f"PPO (sparse_mappo iteration - rollout) {t_plain - t_roll:.2f} s, "
+              f"reward model + implicit rewards ({cfg.algo} - sparse_mappo) {t_train - t_plain:.2f} s")
 
     seeds = extra["mem_seeds"]
     keys = jax.random.split(key, seeds)

@@ -31,10 +31,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import run  # noqa: E402
 
+# The reduced budget: 200-step episodes (the paper: 1000; ENV_EPISODE_LENGTH=1000 restores it) so
+# that a few hundred thousand steps give about a thousand sparse returns and preference episodes
+# per seed; smaller networks and 5 PPO epochs so that it runs in minutes on a 2-core CPU.
 REDUCED_BUDGET = (
-    "ENV=halfcheetah_2x3", "SEEDS=2", "TOTAL_STEPS=400000", "NUM_ENVS=32", "ROLLOUT_LEN=125",
-    "MINIBATCH_SIZE=500", "EPOCHS=5", "HIDDEN=64", "RM_HIDDEN=64", "RM_STEPS=4", "RM_PAIRS=8",
-    "CHUNK_ITERS=10",
+    "ENV=halfcheetah_2x3", "ENV_EPISODE_LENGTH=200", "SEEDS=2", "TOTAL_STEPS=256000", "NUM_ENVS=32",
+    "ROLLOUT_LEN=100", "MINIBATCH_SIZE=800", "EPOCHS=5", "HIDDEN=64", "RM_HIDDEN=64", "RM_STEPS=4",
+    "RM_PAIRS=8", "CHUNK_ITERS=10",
 )
 DEFAULT_ALGOS = ("imap", "sparse_mappo")
 FINAL_FRACTION = 0.1  # score = mean return over the last 10% of the curve

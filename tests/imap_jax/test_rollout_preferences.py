@@ -66,13 +66,14 @@ def test_gathered_episodes_match_the_trajectory(rolled):
 
 def test_sample_pairs_draws_distinct_usable_episodes(rolled):
     _, rs, _ = rolled
-    pairs = preferences.sample_pairs(rs.index, rs.counter, TAPE, jax.random.PRNGKey(5), (4, 16))
+    sample = jax.jit(preferences.sample_pairs, static_argnums=(2, 4))
+    pairs = sample(rs.index, rs.counter, TAPE, jax.random.PRNGKey(5), (4, 16))
     usable = np.asarray(usable_episodes(rs.index, rs.counter, TAPE))
     assert pairs.a.shape == (4, 16) and bool(pairs.usable.all())
     assert usable[np.asarray(pairs.a)].all() and usable[np.asarray(pairs.b)].all()
     assert (np.asarray(pairs.a) != np.asarray(pairs.b)).all()
     empty = rs.index._replace(filled=jnp.zeros_like(rs.index.filled))
-    none = preferences.sample_pairs(empty, rs.counter, TAPE, jax.random.PRNGKey(5), (3,))
+    none = sample(empty, rs.counter, TAPE, jax.random.PRNGKey(5), (3,))
     assert not bool(none.usable.any())
 
 
