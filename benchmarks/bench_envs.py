@@ -32,7 +32,8 @@ import numpy as np
 from mujoco import mjx, rollout
 
 from envs import mamujoco
-from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS, load_model
+from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS
+from envs.mamujoco.tasks import hopper_healthy
 
 DEFAULTS = {
     "MODE": "speed",
@@ -189,7 +190,6 @@ def native_trajectory(model, task, n, seed):
 
 
 def _healthy_np(d):
-    from envs.mamujoco.tasks import hopper_healthy
     return hopper_healthy(jnp.asarray(d.qpos), jnp.asarray(d.qvel))
 
 

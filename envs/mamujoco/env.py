@@ -21,7 +21,7 @@ from mujoco import mjx
 
 from envs.core import EnvState, agent_ids, select_tree, unknown_name, update_episode_metrics
 from envs.mamujoco.partitions import action_slots, agent_slots, padded_index, slot_index
-from envs.mamujoco.tasks import Task
+from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY, Task
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 
@@ -122,11 +122,12 @@ class MaMuJoCoEnv:
         self.num_features = len(self.feature_names)
 
     def _check_bodies(self):
+        """The Reacher reward reads bodies by index: check them against the model's names."""
         if self.task.scenario == "Reacher":
-            from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY
             ids = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "fingertip"),
                    mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "target"))
-            assert ids == (REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY), ids
+            if ids != (REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY):
+                raise ValueError(f"reacher.xml: fingertip/target bodies are {ids}")
 
     def __repr__(self):
         return (f"MaMuJoCoEnv({self.name!r}, agents={self.num_agents}, obs_sizes={self.obs_sizes},"
