@@ -46,6 +46,10 @@ BUDGET: Dict[str, Tuple[str, ...]] = {
 }
 
 
+# per-iteration training metrics kept in each row (when the variant logs them)
+DIAGNOSTICS = ("rm/valid_pairs", "rm/pref_acc")
+
+
 def run_names() -> List[str]:
     """Every registered variant, then the extra runs."""
     return list(algorithms.VARIANTS) + list(EXTRA_RUNS)
@@ -119,9 +123,13 @@ def train_one(run: str, env_name: str, args, evaluators: Dict) -> List[Dict]:
     for seed in range(cfg.seeds):
         curve = forward_fill(metrics["train/episode_return"][seed])
         final = 100.0 * float(win[seed]) if combat else float(ret[seed])
-        rows.append({"env": env_name, "algo": run, "seed": seed, "final": final,
-                     "eval_return": float(ret[seed]), "eval_win_rate": float(win[seed]),
-                     "steps": steps, "curve": [float(x) for x in curve], "wall_s": round(wall, 1)})
+        row = {"env": env_name, "algo": run, "seed": seed, "final": final,
+               "eval_return": float(ret[seed]), "eval_win_rate": float(win[seed]),
+               "steps": steps, "curve": [float(x) for x in curve], "wall_s": round(wall, 1)}
+        for name in DIAGNOSTICS:   # reward-model health: labelled pairs per step, last accuracy
+            if name in metrics:
+                row[name] = [float(x) for x in metrics[name][seed]]
+        rows.append(row)
     return rows
 
 
@@ -210,8 +218,10 @@ def main(argv=None) -> int:
             rows = train_one(name, env_name, args, evaluators)
             results["runs"].extend(rows)
             finals = [r["final"] for r in rows]
+            pairs = [np.mean(r["rm/valid_pairs"]) for r in rows if "rm/valid_pairs" in r]
+            labelled = f", {np.mean(pairs):.1f} valid pairs/step" if pairs else ""
             print(f"{env_name:18s} {name:18s} final {np.mean(finals):9.2f} +- {np.std(finals):7.2f} "
-                  f"({rows[0]['wall_s']:.0f} s incl. compile)", flush=True)
+                  f"({rows[0]['wall_s']:.0f} s incl. compile{labelled})", flush=True)
             (out / "results.json").write_text(json.dumps(results, indent=1))
     print_ordering(results, out)
     return 0
