@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from imap_jax import networks
-from imap_jax.rollout import EpisodeBatch, Transition
+from imap_jax.rollout import ACTION_BOUND, EpisodeBatch, Transition
 
 MIN_DENOM = 1.0
 
@@ -115,9 +115,10 @@ class IPLRewardModel:
 
     # -- network application, any leading axes ------------------------------------------------
     def _action_in(self, action):
+        """q_i sees the action the env executed: one-hot (discrete) or clipped to the bounds."""
         if self.env.discrete:
             return jax.nn.one_hot(action, self.env.num_actions)
-        return action
+        return jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
 
     def local_q(self, params, obs, action):
         """`obs [..., N, O], action [..., N, A] | [..., N] -> [..., N]`."""
