@@ -667,6 +667,10 @@ class LLMJudge:
         p, valid, self.last_stats = self.judge(features_a, features_b, returns_a, returns_b)
         return p, valid
 
+    def log_metrics(self) -> Dict[str, float]:
+        """`judge/*` counters of the last call, for the training log (see `judge_metrics`)."""
+        return judge_metrics(self.last_stats)
+
     def close(self) -> None:
         """Stop the worker threads (requests in flight finish in the background)."""
         if self._pool is not None:

@@ -216,6 +216,15 @@ def _host_labels(trainer: Trainer, state: TrainState, pairs):
             jnp.asarray(np.asarray(valid, bool).reshape(shape)))
 
 
+def host_judge_metrics(judge, num_seeds: int) -> Dict[str, jax.Array]:
+    """The host judge's counters of its last call (e.g. `judge/fallbacks`), as `[num_seeds]`
+    arrays beside the iteration's metrics; empty for judges that keep none (`log_metrics`)."""
+    log = getattr(judge.fn, "log_metrics", None)
+    if log is None:
+        return {}
+    return {name: jnp.full((num_seeds,), value, jnp.float32) for name, value in log().items()}
+
+
 def _to_json(value):
     value = float(value)
     return None if math.isnan(value) else value
@@ -253,7 +262,7 @@ class Runner:
             state, traj, pairs = self.collect(state)
             p, valid = _host_labels(t, state, pairs)
             state, metrics = self.learn(state, traj, pairs, p, valid)
-            history.append(metrics)
+            history.append(dict(metrics, **host_judge_metrics(t.judge, self.config.seeds)))
         return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
 
 

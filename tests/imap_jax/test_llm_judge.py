@@ -178,6 +178,20 @@ def test_refused_connection_falls_back_fast_and_marks_the_server_down():
     assert stats["server_down"] == 2
 
 
+def test_fallbacks_reach_the_training_log():
+    """The host loop logs the judge's counters of each call beside the iteration's metrics."""
+    from imap_jax.preferences import Judge
+    from imap_jax.train import host_judge_metrics
+
+    judge = make_judge(f"http://127.0.0.1:{free_port()}")
+    judge(*batch((GOOD, BAD), (BAD, GOOD)))
+    logged = host_judge_metrics(Judge(judge, host=True), num_seeds=3)
+    assert logged["judge/fallbacks"].shape == (3,)
+    np.testing.assert_array_equal(logged["judge/fallbacks"], [2.0, 2.0, 2.0])
+    np.testing.assert_array_equal(logged["judge/fallback_rate"], [1.0, 1.0, 1.0])
+    assert host_judge_metrics(Judge(lambda *a: None, host=True), num_seeds=3) == {}
+
+
 def test_server_errors_are_retried_until_success():
     script = [error(500), error(503), answer("#1", SOFT)]
     with FakeChatServer(script) as server:
