@@ -11,7 +11,7 @@ STAMP := $(VENV)/.stamp
 export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
 OVERRIDES := $(MAKEOVERRIDES)
 
-.PHONY: venv test test-fast train sweep eval bench-envs bench-combat bench-train exp-mamujoco exp-combat exp-ablation exp-judges clean
+.PHONY: venv test train sweep eval bench-envs bench-combat bench-train exp-mamujoco exp-combat exp-ablation exp-judges clean
 
 venv: $(STAMP)
 
