@@ -16,28 +16,18 @@ import platform
 import re
 import subprocess
 import sys
-import time
 
 import jax
-import jax.numpy as jnp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import envs  # noqa: E402
+from timing import random_valid_actions, time_compiled  # noqa: E402
 
 PAIRS = (("protoss_5_vs_5", "smacv2_5_units"), ("protoss_10_vs_10", "smacv2_10_units"))
 EXTRA = ("terran_5_vs_5", "zerg_5_vs_5", "terran_10_vs_10", "zerg_10_vs_10", "protoss_10_vs_11")
 SMAX_PYTHON = os.path.join(ROOT, ".venv-bench", "bin", "python")
-
-
-def random_valid_actions(key: jax.Array, avail: jax.Array) -> jax.Array:
-    """`[..., A]` bool -> `[...]` int32 uniform over the available actions (one uniform per
-    agent and an inverse CDF, as `jax.random.choice(..., p=avail / avail.sum())` does).
-    """
-    cdf = jnp.cumsum(avail, axis=-1)
-    u = jax.random.uniform(key, avail.shape[:-1]) * cdf[..., -1]
-    return jnp.sum(cdf <= u[..., None], axis=-1).astype(jnp.int32)
 
 
 def make_run(env, num_envs: int, steps: int):
@@ -61,14 +51,7 @@ def make_run(env, num_envs: int, steps: int):
 def bench_ours(name: str, num_envs: int, steps: int, repeats: int):
     """(compile seconds, env steps/s) of scenario `name`."""
     run = make_run(envs.make(name), num_envs, steps)
-    start = time.perf_counter()
-    run(jax.random.PRNGKey(0)).block_until_ready()
-    compile_s = time.perf_counter() - start
-    best = float("inf")
-    for i in range(repeats):
-        start = time.perf_counter()
-        run(jax.random.PRNGKey(i + 1)).block_until_ready()
-        best = min(best, time.perf_counter() - start)
+    compile_s, best = time_compiled(run, repeats)
     return compile_s, num_envs * steps / best
 
 

@@ -6,20 +6,10 @@ Same method as bench_combat.py: B envs under vmap, T steps in one lax.scan, heur
 best of REPEATS timed calls after the compiling one. Prints one `RESULT` line.
 """
 import sys
-import time
 
 import jax
-import jax.numpy as jnp
 from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
-
-
-def random_valid_actions(key, avail):
-    """`[..., A]` 0/1 -> `[...]` uniform over the available actions (inverse CDF, one uniform
-    per agent: what `jax.random.choice(..., p=avail / avail.sum())` does).
-    """
-    cdf = jnp.cumsum(avail, axis=-1)
-    u = jax.random.uniform(key, avail.shape[:-1]) * cdf[..., -1]
-    return jnp.sum(cdf <= u[..., None], axis=-1).astype(jnp.int32)
+from timing import random_valid_actions, time_compiled
 
 
 def main(name: str, num_envs: int, steps: int, repeats: int) -> None:
@@ -44,15 +34,7 @@ def main(name: str, num_envs: int, steps: int, repeats: int) -> None:
         state, rewards = jax.lax.scan(body, state, jax.random.split(key_steps, steps))
         return rewards.sum()
 
-    run = jax.jit(run)
-    start = time.perf_counter()
-    run(jax.random.PRNGKey(0)).block_until_ready()
-    compile_s = time.perf_counter() - start
-    best = float("inf")
-    for i in range(repeats):
-        start = time.perf_counter()
-        run(jax.random.PRNGKey(i + 1)).block_until_ready()
-        best = min(best, time.perf_counter() - start)
+    compile_s, best = time_compiled(jax.jit(run), repeats)
     print(f"RESULT SMAX {name} B={num_envs} compile={compile_s:.1f}s "
           f"env-steps/s={num_envs * steps / best:.0f}")
 
