@@ -9,16 +9,15 @@ One iteration (Algorithm 1), all inside `jit` by default:
              dual advantages -> PPO epochs x minibatches -> metrics
 
 `Trainer` exposes the pieces (`init`, `collect`, `learn`, `iteration`, `chunk`) so the host loop
-(`run`) can run chunks of iterations for progress bars, JSON-lines metrics and checkpoints of
-the carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at once.
+(`imap_jax.host.run`) can run chunks of iterations for progress bars, JSON-lines metrics and
+checkpoints of the carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at once.
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Dict, NamedTuple, Optional
+from typing import Any, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -264,59 +263,3 @@ class Runner:
             state, metrics = self.learn(state, traj, pairs, p, valid)
             history.append(dict(metrics, **host_judge_metrics(t.judge, self.config.seeds)))
         return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
-
-
-def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True,
-        on_chunk=None) -> Dict[str, Any]:
-    """Train `config.seeds` seeds in chunks of `chunk_iters` iterations; write config.json,
-    metrics.jsonl (one line per iteration, seed means plus per-seed returns) and summary.json.
-
-    `on_chunk(state, iteration)` is called after each chunk (e.g. to save a checkpoint).
-    """
-    from tqdm import tqdm
-
-    run_dir = Path(run_dir) if run_dir is not None else run_dir_for(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2, default=str))
-    runner = Runner(config)
-    steps_per_iter = config.batch_size
-    start = time.time()
-    state = runner.init(runner.keys())
-    done_iters, last_return = 0, None
-    bar = tqdm(total=config.num_iterations * steps_per_iter, unit="step", unit_scale=True,
-               disable=not progress, desc=f"{config.env} {config.algo}")
-    curve = []
-    with open(run_dir / "metrics.jsonl", "w") as log:
-        while done_iters < config.num_iterations:
-            n = min(config.chunk_iters, config.num_iterations - done_iters)
-            state, metrics = runner.run_iterations(state, n)
-            metrics = jax.device_get(metrics)
-            for j in range(n):
-                it = done_iters + j + 1
-                row = {"iteration": it, "env_steps": it * steps_per_iter,
-                       "time_s": round(time.time() - start, 2)}
-                for name, arr in metrics.items():
-                    row[name] = _to_json(np.nanmean(arr[:, j])) if np.any(~np.isnan(arr[:, j])) else None
-                per_seed = [_to_json(x) for x in metrics["train/episode_return"][:, j]]
-                row["train/episode_return_per_seed"] = per_seed
-                if row["train/episode_return"] is not None:
-                    last_return = row["train/episode_return"]
-                    curve.append((row["env_steps"], last_return))
-                log.write(json.dumps(row) + "\n")
-            log.flush()
-            done_iters += n
-            bar.update(n * steps_per_iter)
-            bar.set_postfix(ret=f"{last_return:.1f}" if last_return is not None else "n/a")
-            if on_chunk is not None:
-                on_chunk(state, done_iters)
-    bar.close()
-    wall = time.time() - start
-    summary = {
-        "env": config.env, "algo": config.algo, "seeds": config.seeds,
-        "iterations": done_iters, "env_steps_per_seed": done_iters * steps_per_iter,
-        "final_return": last_return, "wall_s": round(wall, 1),
-        "env_steps_per_s": round(done_iters * steps_per_iter * config.seeds / wall, 1),
-        "curve": curve, "run_dir": str(run_dir),
-    }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
