@@ -34,6 +34,7 @@ from mujoco import mjx, rollout
 from envs import mamujoco
 from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS
 from envs.mamujoco.tasks import hopper_healthy
+from timing import best_time
 
 DEFAULTS = {
     "MODE": "speed",
@@ -66,19 +67,6 @@ def parse_args(argv):
 def machine() -> str:
     return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
             f"jax {jax.__version__} on {jax.default_backend()}, mujoco {mujoco.__version__}")
-
-
-def best_time(fn, repeats):
-    """(compile+first call seconds, best of `repeats` call seconds) of `fn()`."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return first, best
 
 
 # ------------------------------------------------------------------ speed

@@ -1,5 +1,5 @@
-"""What both sides of the combat benchmark share (plain JAX, no project imports, so the SMAX
-side can use it from its own venv): the random valid action sampler and the timing method."""
+"""What the benchmarks share (plain JAX, no project imports, so the SMAX side can use it from its
+own venv): the timing method and the random valid action sampler."""
 import time
 from typing import Callable, Tuple
 
@@ -15,15 +15,21 @@ def random_valid_actions(key: jax.Array, avail: jax.Array) -> jax.Array:
     return jnp.sum(cdf <= u[..., None], axis=-1).astype(jnp.int32)
 
 
-def time_compiled(run: Callable[[jax.Array], jax.Array], repeats: int) -> Tuple[float, float]:
-    """`(compile seconds, best seconds)`: the first call of jitted `run(key)` compiles, the best
-    of `repeats` later calls (fresh keys) is the timing."""
+def best_time(fn: Callable[[], object], repeats: int) -> Tuple[float, float]:
+    """`(first-call seconds, best of `repeats` later calls)` of `fn()`; the first call of a
+    jitted function includes its compilation. Results are blocked on before the clock stops."""
     start = time.perf_counter()
-    run(jax.random.PRNGKey(0)).block_until_ready()
-    compile_s = time.perf_counter() - start
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
     best = float("inf")
-    for i in range(repeats):
+    for _ in range(repeats):
         start = time.perf_counter()
-        run(jax.random.PRNGKey(i + 1)).block_until_ready()
+        jax.block_until_ready(fn())
         best = min(best, time.perf_counter() - start)
-    return compile_s, best
+    return first, best
+
+
+def time_compiled(run: Callable[[jax.Array], jax.Array], repeats: int) -> Tuple[float, float]:
+    """`best_time` of jitted `run(key)` with a fresh key per call: `(compile s, best s)`."""
+    keys = iter([jax.random.PRNGKey(i) for i in range(repeats + 1)])
+    return best_time(lambda: run(next(keys)), repeats)
