@@ -70,6 +70,7 @@ class Config:
     rm_pairs: int = 8
     beta: float = 2.0
     chi2_coef: float = 0.5
+    local_chi2_coef: float = 0.0
     ev_clip: float = 7.0
     mixer: str = "linear"
     mixer_eps: float = 0.01
@@ -128,7 +129,7 @@ class Config:
         for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
                     "loss_limit"):
             need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
-        for key in ("ent_coef", "value_coef", "chi2_coef", "value_clip"):
+        for key in ("ent_coef", "value_coef", "chi2_coef", "local_chi2_coef", "value_clip"):
             need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
         need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
         need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")

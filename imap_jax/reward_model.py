@@ -13,6 +13,11 @@ regulariser, i.e. maximising the concave phi(R) = -chi2_coef * R^2 on every step
 episodes (IPL's `c * mean(r^2)`):
 
     L_Q = mean_pairs BCE(sigmoid(S(a) - S(b)), p_a_better) + chi2_coef * mean_steps R_t^2
+          [+ local_chi2_coef * mean_{steps, agents} r_{i,t}^2]
+
+The bracketed term is an option (`LOCAL_CHI2_COEF`, default 0, not in the paper): BT and chi^2 on R
+constrain only the mixed reward, so the split of R into local r_i (which the local advantage
+streams read) is otherwise free; the same concave phi on each r_i prefers small local rewards.
 
 V-step (v_i; q and mixer fixed): the Extreme-V (Gumbel) loss of XQL / Div99 on the same steps,
 with z = (Q_tot - V_tot) / beta clipped above at `ev_clip` and the exponent max-normalised:
@@ -101,6 +106,7 @@ class IPLRewardModel:
         self.gamma = config.gamma
         self.beta = config.beta
         self.chi2_coef = config.chi2_coef
+        self.local_chi2_coef = config.local_chi2_coef
         self.ev_clip = config.ev_clip
         self.num_agents = env.num_agents
         hidden = (config.rm_hidden, config.rm_hidden)
@@ -174,17 +180,22 @@ class IPLRewardModel:
         params = IPLParams(q_and_mixer[0], v_params, q_and_mixer[1])
 
         def rewards(ep):
-            r, *_ = self.implicit_rewards(params, ep.obs, ep.action, ep.next_obs, ep.global_state,
-                                          ep.next_global_state, ep.terminated)
-            return r
+            r, _, q, v_next, _ = self.implicit_rewards(params, ep.obs, ep.action, ep.next_obs,
+                                                       ep.global_state, ep.next_global_state, ep.terminated)
+            not_term = 1.0 - ep.terminated.astype(jnp.float32)
+            return r, q - self.gamma * not_term[..., None] * v_next      # [P, L], [P, L, N]
 
-        r_a, r_b = rewards(episodes_a), rewards(episodes_b)
+        (r_a, local_a), (r_b, local_b) = rewards(episodes_a), rewards(episodes_b)
         s_a = discounted_sum(r_a, episodes_a.mask, self.gamma)
         s_b = discounted_sum(r_b, episodes_b.mask, self.gamma)
         logit = s_a - s_b
         pref = bt_loss(logit, p_a_better, valid)
         step_mask = jnp.concatenate([episodes_a.mask & valid[:, None], episodes_b.mask & valid[:, None]])
         reg = chi2_penalty(jnp.concatenate([r_a, r_b]), step_mask, self.chi2_coef)
+        if self.local_chi2_coef > 0:      # the same phi on every agent's r_i (not in the paper)
+            local = jnp.concatenate([local_a, local_b])
+            reg = reg + chi2_penalty(local, jnp.broadcast_to(step_mask[..., None], local.shape),
+                                     self.local_chi2_coef)
         correct = jnp.where(p_a_better > 0.5, logit > 0, jnp.where(p_a_better < 0.5, logit < 0, True))
         acc = jnp.sum(jnp.where(valid, correct, False)) / jnp.maximum(jnp.sum(valid), MIN_DENOM)
         return pref + reg, {"rm/pref_loss": pref, "rm/chi2": reg, "rm/pref_acc": acc,

@@ -89,11 +89,17 @@ class Trainer:
     # -- collect: rollout + pair sampling --------------------------------------------------------
     def collect(self, state: TrainState):
         """`-> (state, traj [T, E], pairs [rm_steps, rm_pairs])`."""
-        key, key_roll, key_pairs = jax.random.split(state.key, 3)
-        rollout, traj = self.rollout(state.params.actor, state.rollout, key_roll)
+        rollout, key, traj, pairs = self.collect_from(state.params.actor, state.rollout, state.key)
+        return state._replace(rollout=rollout, key=key), traj, pairs
+
+    def collect_from(self, actor_params, rollout: RolloutState, key):
+        """The collect stage on only what it reads: `-> (rollout, key, traj, pairs)`. One compiled
+        copy serves every variant that shares the env (their TrainStates differ elsewhere)."""
+        key, key_roll, key_pairs = jax.random.split(key, 3)
+        rollout, traj = self.rollout(actor_params, rollout, key_roll)
         pairs = preferences.sample_pairs(rollout.index, rollout.counter, self.tape_len, key_pairs,
                                          (self.config.rm_steps, self.config.rm_pairs))
-        return state._replace(rollout=rollout, key=key), traj, pairs
+        return rollout, key, traj, pairs
 
     def label(self, state: TrainState, pairs):
         """In-jit labels `(p_a_better, valid)`, both `[rm_steps, rm_pairs]`."""

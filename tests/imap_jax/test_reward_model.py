@@ -7,7 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from imap_jax.reward_model import bt_loss, chi2_penalty, discounted_sum, extreme_v_loss
+import envs
+from imap_jax.config import parse_overrides
+from imap_jax.reward_model import IPLRewardModel, bt_loss, chi2_penalty, discounted_sum, extreme_v_loss
+from imap_jax.rollout import EpisodeBatch
 
 
 def _log_sigmoid(x):
@@ -129,3 +132,42 @@ def test_theorem_3_2_implicit_returns_match_true_returns_as_pairs_grow():
     many = _recovered_correlation(num_pairs=4000)
     assert many > 0.95, many
     assert many > few, (few, many)
+
+
+def test_local_chi2_adds_coef_times_mean_squared_local_reward():
+    """LOCAL_CHI2_COEF (an option, not in the paper) adds `c * mean_{t,i} r_{i,t}^2` to the Q-step
+    loss over the valid pairs' steps, with `r_i = q_i - gamma (1 - term) v_i(o')` built by hand."""
+    env = envs.make("toy_continuous")
+    base = ["ENV=toy_continuous", "RM_HIDDEN=8", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32"]
+    plain = IPLRewardModel(env, parse_overrides(base))
+    local = IPLRewardModel(env, parse_overrides(base + ["LOCAL_CHI2_COEF=0.3"]))
+    state = plain.init(jax.random.PRNGKey(0))
+    p_, length, n = 3, 5, env.num_agents
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+
+    def episodes(k):
+        k1, k2, k3, k4 = jax.random.split(k, 4)
+        mask = jnp.arange(length)[None, :] < jnp.array([[5], [3], [4]])
+        return EpisodeBatch(
+            obs=jax.random.normal(k1, (p_, length, n, env.obs_size)),
+            action=jax.random.normal(k2, (p_, length, n, env.action_size)),
+            next_obs=jax.random.normal(k3, (p_, length, n, env.obs_size)),
+            global_state=jax.random.normal(k4, (p_, length, env.state_size)),
+            next_global_state=jax.random.normal(k4, (p_, length, env.state_size)) + 1.0,
+            terminated=jnp.zeros((p_, length), bool).at[1, 2].set(True), mask=mask,
+            sparse_return=jnp.zeros((p_,)), features=jnp.zeros((p_, 1)))
+
+    ep_a, ep_b = episodes(keys[0]), episodes(keys[1])
+    p_better, valid = jnp.array([1.0, 0.0, 0.5]), jnp.array([True, False, True])
+    qm = (state.params.q, state.params.mixer)
+    loss0, _ = plain.q_loss(qm, state.params.v, ep_a, ep_b, p_better, valid)
+    loss1, _ = local.q_loss(qm, state.params.v, ep_a, ep_b, p_better, valid)
+    squares, count = 0.0, 0
+    for ep in (ep_a, ep_b):
+        q = np.asarray(plain.local_q(state.params.q, ep.obs, ep.action))
+        v_next = np.asarray(plain.local_v(state.params.v, ep.next_obs))
+        r = q - plain.gamma * (1.0 - np.asarray(ep.terminated, np.float32))[..., None] * v_next
+        keep = np.asarray(ep.mask) & np.asarray(valid)[:, None]
+        squares += float(np.sum((r ** 2)[keep]))
+        count += int(keep.sum()) * n
+    np.testing.assert_allclose(float(loss1 - loss0), 0.3 * squares / count, rtol=1e-4)

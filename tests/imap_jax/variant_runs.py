@@ -1,0 +1,77 @@
+"""Every registered variant, a few jitted iterations on one real task, with one compiled rollout.
+
+Shared by test_variants_mamujoco.py, test_variants_mamujoco_more.py and test_variants_combat.py
+(separate files so that pytest-xdist's `--dist loadfile` spreads them over its workers).
+
+Compiling the env step dominates (MJX: ~15 s per rollout on 2 cores; the learning update of one
+variant: a few seconds), so the rollout is compiled once per task and env reward mode
+(`Trainer.collect_from` reads only the actor parameters, the rollout state and the key, which every
+variant of a task shares), and each variant compiles only its own `label` and `learn`. An
+iteration is exactly `Trainer.iteration`: collect -> label -> learn.
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from imap_jax import algorithms
+from imap_jax.config import parse_overrides
+from imap_jax.train import Trainer
+
+TINY = ["NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8", "EPOCHS=2", "HIDDEN=8", "RM_HIDDEN=8",
+        "RM_STEPS=2", "RM_PAIRS=2", "ENV_EPISODE_LENGTH=4", "TOTAL_STEPS=32"]
+ITERS = 2
+MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1"]     # the tasks of test_variants_mamujoco_more.py
+# Metrics that are NaN by design when no episode finished in an iteration.
+MAY_BE_NAN = ("train/episode_return", "train/episode_length")
+
+
+def _changed(a, b) -> bool:
+    return any(not np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def run_every_variant(env_name: str, extra=()):
+    """`-> {variant: (trainer, state0, state, metrics [ITERS])}` for every registered variant."""
+    trainers = {name: Trainer(parse_overrides([f"ENV={env_name}", f"ALGO={name}"] + TINY + list(extra)))
+                for name in algorithms.VARIANTS}
+    collect = {}                                    # env reward mode -> one compiled collect
+    for t in trainers.values():
+        collect.setdefault(t.variant.env_reward, jax.jit(t.collect_from))
+    out = {}
+    for name, t in trainers.items():
+        label, learn = jax.jit(t.label), jax.jit(t.learn)
+        state0 = state = t.init(jax.random.PRNGKey(0))
+        history = []
+        for _ in range(ITERS):
+            rollout, key, traj, pairs = collect[t.variant.env_reward](state.params.actor, state.rollout, state.key)
+            state = state._replace(rollout=rollout, key=key)
+            p, valid = label(state, pairs)
+            state, metrics = learn(state, traj, pairs, p, valid)
+            history.append(jax.device_get(metrics))
+        metrics = {k: np.stack([h[k] for h in history]) for k in history[0]}
+        out[name] = (t, state0, state, metrics)
+    return out
+
+
+def check_variant_run(name, trainer, state0, state, metrics):
+    """What every variant must do on every task; raises AssertionError naming the variant."""
+    for key, value in metrics.items():
+        if key not in MAY_BE_NAN:
+            assert np.isfinite(value).all(), f"{name}: {key} = {value}"
+    assert (metrics["train/episodes"] > 0).all(), name          # 4-step episodes in 8-step rollouts
+    assert np.isfinite(metrics["train/episode_return"]).all(), name
+    assert _changed(state0.params.actor, state.params.actor), f"{name}: actor did not move"
+    assert _changed(state0.params.critic, state.params.critic), f"{name}: critic did not move"
+    assert int(state.iteration) == ITERS, name
+    if trainer.source.uses_preferences:
+        assert (metrics["rm/valid_pairs"][-1] > 0), f"{name}: no labelled pairs"
+        assert _changed(state0.rm_state, state.rm_state), f"{name}: reward model did not move"
+        assert np.isfinite(metrics["rm/pref_loss"]).all(), name
+    else:
+        assert "rm/pref_loss" not in metrics, name
+    if "adv/prop42_gap" in metrics:               # IPL sources, exact local delta: Prop. 4.2 holds
+        assert metrics["adv/prop42_gap"].max() < 1e-3, f"{name}: {metrics['adv/prop42_gap']}"
+    if trainer.variant.policy_loss == "awbc":
+        assert "awbc/weight_mean" in metrics and "ppo/clip_frac" not in metrics, name
+    else:
+        assert "ppo/clip_frac" in metrics, name
