@@ -5,8 +5,11 @@
 
 Fields left at `None` take the paper's defaults for the env family (Appendix C, Table
 "Key hyperparameters"): MaMuJoCo lr 3e-4, minibatch 512, MLP 2x256; the combat grid lr 5e-4,
-minibatch 256, hidden 128. Every check runs in `__post_init__`, before anything is compiled,
-and fails with one sentence that says what to change. Keys prefixed `ENV_` are passed to
+minibatch 256, hidden 128. `ACTOR=gru` swaps the actors for the paper's recurrent ones
+(Dense(HIDDEN) -> GRU(GRU_HIDDEN=128) -> Dense(HIDDEN) -> output); its PPO minibatches are
+groups of whole environments (`NUM_ENVS / num_minibatches` envs x ROLLOUT_LEN steps). Every
+check runs in `__post_init__`, before anything is compiled, and fails with one sentence that
+says what to change. Keys prefixed `ENV_` are passed to
 `envs.make` (e.g. `ENV_PHYSICS=fast` -> `envs.make(name, physics="fast")`).
 """
 from __future__ import annotations
@@ -61,6 +64,7 @@ class Config:
     # networks
     actor: str = "mlp"
     hidden: Optional[int] = None
+    gru_hidden: int = 128  # ACTOR=gru: the GRU's hidden-state width (the paper's 128)
     share_params: bool = True
     log_std_init: float = -0.5
     # IPL reward model
@@ -124,7 +128,8 @@ class Config:
         need(self.judge in preferences.judge_names(),
              f"JUDGE={self.judge} is unknown; choose one of {', '.join(preferences.judge_names())}.")
         for key in ("seeds", "num_envs", "rollout_len", "epochs", "minibatch_size", "hidden",
-                    "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every", "ckpt_keep"):
+                    "gru_hidden", "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every",
+                    "ckpt_keep"):
             need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
         for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
                     "loss_limit"):
@@ -140,8 +145,14 @@ class Config:
              f"TOTAL_STEPS={self.total_steps} is below one iteration ({self.batch_size} steps); "
              f"raise it or lower NUM_ENVS*ROLLOUT_LEN.")
         need(self.actor in ("mlp", "gru"), f"ACTOR={self.actor} is unknown; choose mlp or gru.")
-        need(self.actor == "mlp",
-             "ACTOR=gru is not implemented yet (recurrent PPO needs sequence minibatches); use ACTOR=mlp.")
+        if self.actor == "gru":
+            num_mb = self.batch_size // self.minibatch_size
+            divisors = [k for k in range(1, self.num_envs + 1) if self.num_envs % k == 0]
+            need(self.num_envs % num_mb == 0,
+                 f"ACTOR=gru takes PPO minibatches of whole environments, so the {num_mb} minibatches "
+                 f"(NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide NUM_ENVS={self.num_envs}; set "
+                 f"MINIBATCH_SIZE to ROLLOUT_LEN={self.rollout_len} times a divisor of NUM_ENVS "
+                 f"({', '.join(str(self.rollout_len * k) for k in divisors)}).")
         need(self.mixer in ("linear", "hyper"), f"MIXER={self.mixer} is unknown; choose linear or hyper.")
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")

@@ -4,8 +4,9 @@
     make eval RUN=runs/... EPISODES=10
 
 The deterministic policy takes the Gaussian mean (clipped to the action bounds, as in training)
-or the argmax over available actions. Each seed of the checkpoint plays `EPISODES` episodes in
-parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
+or the argmax over available actions; a recurrent actor (ACTOR=gru) carries its hidden state
+through the episode, from zeros at the first step. Each seed of the checkpoint plays `EPISODES`
+episodes in parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
 reward the agents were trained on) and, where the env reports it (the combat grid), `won`.
 Prints per-seed and overall mean return and win rate. For combat scenarios it also renders one
 episode of seed 0 to `<run dir>/episode.gif` (or `RENDER=<path.gif>`) with the drawing of
@@ -32,13 +33,13 @@ RENDER_MODULE = "envs.combat.render"
 USAGE = "usage: python -m imap_jax eval RUN=<run dir> [EPISODES=10] [SEED=0] [STEP=<iteration>] [RENDER=<file>]"
 
 
-def deterministic_action(policy, actor_params, obs, avail):
-    """One env's agents: `obs [N, O], avail [N, K] -> action` (`[N]` int32 or `[N, A]` float)."""
+def deterministic_action(policy, actor_params, carry, obs, avail, first):
+    """One env's agents: `carry [N, H] | (), obs [N, O], avail [N, K], first [] -> (carry, action)`,
+    the action `[N]` int32 or `[N, A]` float (clipped to the action bounds)."""
+    carry, action = policy.mode_step(actor_params, carry, obs, avail, first)
     if policy.discrete:
-        logits = policy.module.apply(actor_params, obs, avail)
-        return jnp.argmax(jnp.where(avail, logits, -jnp.inf), axis=-1).astype(jnp.int32)
-    mean, _ = policy.module.apply(actor_params, obs)
-    return jnp.clip(mean, -ACTION_BOUND, ACTION_BOUND)
+        return carry, action
+    return carry, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
 
 
 def make_evaluator(env, policy, episodes: int):
@@ -49,18 +50,20 @@ def make_evaluator(env, policy, episodes: int):
 
     def evaluate(actor_params, key):
         states = jax.vmap(env.reset)(jax.random.split(key, episodes))
-        act = jax.vmap(lambda o, a: deterministic_action(policy, actor_params, o, a))
+        act = jax.vmap(lambda c, o, a, f: deterministic_action(policy, actor_params, c, o, a, f))
         keep = {k: v for k, v in states.metrics.items() if k in ("episode_return", WON_KEY)}
-        init = (states, jnp.zeros((episodes,), bool), jax.tree_util.tree_map(jnp.zeros_like, keep))
+        init = (states, policy.initial_carry(episodes), jnp.ones((episodes,), bool),
+                jnp.zeros((episodes,), bool), jax.tree_util.tree_map(jnp.zeros_like, keep))
 
         def step(carry, _):
-            es, finished, record = carry
-            ns = jax.vmap(env.step)(es, act(es.obs, es.avail_actions))
-            first = jnp.logical_and(ns.done, jnp.logical_not(finished))
-            record = {k: jnp.where(first, ns.metrics[k], v) for k, v in record.items()}
-            return (ns, jnp.logical_or(finished, ns.done), record), None
+            es, actor_carry, first, finished, record = carry
+            actor_carry, action = act(actor_carry, es.obs, es.avail_actions, first)
+            ns = jax.vmap(env.step)(es, action)
+            ended = jnp.logical_and(ns.done, jnp.logical_not(finished))
+            record = {k: jnp.where(ended, ns.metrics[k], v) for k, v in record.items()}
+            return (ns, actor_carry, ns.done, jnp.logical_or(finished, ns.done), record), None
 
-        (_, _, record), _ = jax.lax.scan(step, init, None, length=env.episode_length)
+        (_, _, _, _, record), _ = jax.lax.scan(step, init, None, length=env.episode_length)
         out = {"return": record["episode_return"]}
         if WON_KEY in record:
             out[WON_KEY] = record[WON_KEY]
@@ -137,15 +140,19 @@ def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional
     env, policy = trainer.env, trainer.policy
 
     @jax.jit
-    def step(state):
-        actions = deterministic_action(policy, actor_params, state.obs, state.avail_actions)
+    def step(state, actor_carry, first):
+        actor_carry, actions = deterministic_action(policy, actor_params, actor_carry, state.obs,
+                                                    state.avail_actions, first)
         internal, won, terminated = env.advance(state.internal, actions)   # no auto-reset
-        return env.step(state, actions), internal, won, terminated
+        return env.step(state, actions), actor_carry, internal, won, terminated
 
     state = jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    actor_carry = jax.tree_util.tree_map(lambda x: x[0], policy.initial_carry(1))
+    first = jnp.asarray(True)
     frames = [_frame(state.internal, False)]
     for _ in range(env.episode_length):
-        state, internal, won, terminated = step(state)
+        state, actor_carry, internal, won, terminated = step(state, actor_carry, first)
+        first = jnp.asarray(False)
         frames.append(_frame(internal, won))
         if bool(terminated):
             break

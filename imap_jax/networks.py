@@ -5,8 +5,11 @@ Agents are an array axis. With `shared=True` (default) one set of weights serves
 own weights (`nn.vmap` over the agent axis).
 
 - `GaussianActor`: MLP -> mean `[N, A]`, state-independent log-std `[N, A]` (MaMuJoCo).
-- `CategoricalActor`: MLP -> logits `[N, K]`, unavailable actions masked (combat grid). A GRU(128)
-  actor as in the paper is not implemented yet; this feed-forward actor is the default.
+- `CategoricalActor`: MLP -> logits `[N, K]`, unavailable actions masked (combat grid).
+- `RecurrentGaussianActor`, `RecurrentCategoricalActor` (`ACTOR=gru`, the paper's SMACv2 agent):
+  each observation row -> Dense(width) + tanh -> `GRUCell(GRU_HIDDEN=128)` over the episode's
+  observation history -> two fully-connected layers (Dense(width) + tanh, then the output layer)
+  -> Gaussian mean / masked logits. The hidden state is `[N, H]` per env (one row per agent).
 - `Critic`: MLP on the global state -> `[]` (normalised value when value normalisation is on).
 - `LocalQ`: `q_i(o_i, a_i)` -> `[N]`; `LocalV`: `v_i(o_i)` -> `[N]`.
 - `LinearMixer`: `M_w[x] = sum_i w_i x_i + w` with `w_i = softplus(u_i) + eps > 0`, shared by
@@ -18,7 +21,7 @@ own weights (`nn.vmap` over the agent axis).
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence, Tuple
+from typing import Callable, Optional, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -96,6 +99,77 @@ class CategoricalActor(nn.Module):
     def __call__(self, obs, avail):
         logits = AgentMLP(self.hidden, self.num_actions, 0.01, self.shared)(obs)
         return jnp.where(avail, logits, MASKED_LOGIT)
+
+
+class RecurrentTorso(nn.Module):
+    """`carry [..., H], x [..., in] -> (carry [..., H], out [..., out])`: Dense(hidden[0]) + tanh,
+    GRUCell(H), then the remaining hidden layers (tanh) and the output layer."""
+
+    hidden: Sequence[int]
+    gru_hidden: int
+    out: int
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, carry, x):
+        x = nn.tanh(nn.Dense(self.hidden[0], kernel_init=_orth(np.sqrt(2.0)))(x))
+        carry, y = nn.GRUCell(self.gru_hidden)(carry, x)
+        return carry, MLP(tuple(self.hidden[1:]), self.out, self.out_scale)(y)
+
+
+class AgentRecurrent(nn.Module):
+    """`carry [N, H], x [N, in] -> (carry [N, H], out [N, out])`; shared weights or one set per agent."""
+
+    hidden: Sequence[int]
+    gru_hidden: int
+    out: int
+    out_scale: float = 1.0
+    shared: bool = True
+
+    @nn.compact
+    def __call__(self, carry, x):
+        if self.shared:
+            return RecurrentTorso(self.hidden, self.gru_hidden, self.out, self.out_scale)(carry, x)
+        per_agent = nn.vmap(
+            RecurrentTorso, variable_axes={"params": 0}, split_rngs={"params": True},
+            in_axes=(0, 0), out_axes=0,
+        )
+        return per_agent(self.hidden, self.gru_hidden, self.out, self.out_scale)(carry, x)
+
+
+class RecurrentGaussianActor(nn.Module):
+    """Continuous GRU actor. `carry [N, H], obs [N, O] -> (carry, (mean [N, A], log_std [N, A]))`."""
+
+    num_agents: int
+    action_size: int
+    hidden: Sequence[int]
+    gru_hidden: int
+    shared: bool = True
+    log_std_init: float = -0.5
+
+    @nn.compact
+    def __call__(self, carry, obs):
+        torso = AgentRecurrent(self.hidden, self.gru_hidden, self.action_size, 0.01, self.shared)
+        carry, mean = torso(carry, obs)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.log_std_init), (self.num_agents, self.action_size)
+        )
+        return carry, (mean, jnp.broadcast_to(log_std, mean.shape))
+
+
+class RecurrentCategoricalActor(nn.Module):
+    """Discrete GRU actor. `carry [N, H], obs [N, O], avail [N, K] -> (carry, masked logits [N, K])`."""
+
+    num_actions: int
+    hidden: Sequence[int]
+    gru_hidden: int
+    shared: bool = True
+
+    @nn.compact
+    def __call__(self, carry, obs, avail):
+        torso = AgentRecurrent(self.hidden, self.gru_hidden, self.num_actions, 0.01, self.shared)
+        carry, logits = torso(carry, obs)
+        return carry, jnp.where(avail, logits, MASKED_LOGIT)
 
 
 class Critic(nn.Module):
@@ -220,46 +294,123 @@ class Policy:
 
     Continuous actions are `[N, A]` float (padded entries masked out of densities); discrete
     actions are `[N]` int32 (unavailable actions masked).
+
+    Feed-forward (`gru_hidden=None`, ACTOR=mlp): `sample` / `log_prob_entropy` see one
+    observation. Recurrent (`gru_hidden=H`, ACTOR=gru): the `*_step` variants take and return the
+    hidden state `carry [N, H]` of one env and a flag `first []` (this step is an episode's first),
+    on which the carry is reset to zeros before the step, so a new episode starts from a zero
+    hidden state. The `*_step` variants also serve the MLP policy (`carry = ()`, `first` unused),
+    so callers can be written once; for it they trace exactly the feed-forward computation.
     """
 
-    def __init__(self, env, hidden: Sequence[int], shared: bool, log_std_init: float):
+    def __init__(self, env, hidden: Sequence[int], shared: bool, log_std_init: float,
+                 gru_hidden: Optional[int] = None):
         self.discrete = env.discrete
         self.obs_size = env.obs_size
         self.num_agents = env.num_agents
+        self.recurrent = gru_hidden is not None
+        self.gru_hidden = gru_hidden
+        hidden = tuple(hidden)
         if env.discrete:
-            self.module = CategoricalActor(env.num_actions, tuple(hidden), shared)
             self.avail_width = env.num_actions
+            self.module = (RecurrentCategoricalActor(env.num_actions, hidden, gru_hidden, shared)
+                           if self.recurrent else CategoricalActor(env.num_actions, hidden, shared))
         else:
-            self.module = GaussianActor(env.num_agents, env.action_size, tuple(hidden), shared, log_std_init)
             self.avail_width = env.action_size
             self.action_mask = jnp.asarray(action_mask_for(env.action_sizes, env.action_size))
+            self.module = (
+                RecurrentGaussianActor(env.num_agents, env.action_size, hidden, gru_hidden, shared,
+                                       log_std_init)
+                if self.recurrent else
+                GaussianActor(env.num_agents, env.action_size, hidden, shared, log_std_init))
+
+    def initial_carry(self, num_envs: int):
+        """Zero hidden state of `num_envs` envs: `[E, N, H]`; `()` for the MLP policy."""
+        if not self.recurrent:
+            return ()
+        return jnp.zeros((num_envs, self.num_agents, self.gru_hidden))
 
     def init(self, key):
         obs = jnp.zeros((self.num_agents, self.obs_size))
-        if self.discrete:
-            return self.module.init(key, obs, jnp.ones((self.num_agents, self.avail_width), bool))
-        return self.module.init(key, obs)
+        args = (obs, jnp.ones((self.num_agents, self.avail_width), bool)) if self.discrete else (obs,)
+        if self.recurrent:
+            args = (jnp.zeros((self.num_agents, self.gru_hidden)),) + args
+        return self.module.init(key, *args)
 
     def _dist(self, params, obs, avail):
         if self.discrete:
             return self.module.apply(params, obs, avail)
         return self.module.apply(params, obs)
 
-    def sample(self, params, obs, avail, key):
-        """One env's agents: `obs [N, O], avail [N, K] -> (action, log_prob [N])`."""
+    def _dist_step(self, params, carry, obs, avail, first):
+        """`-> (carry, distribution parameters)`; the carry is zeroed where `first`."""
+        if not self.recurrent:
+            return carry, self._dist(params, obs, avail)
+        carry = jnp.where(first, jnp.zeros_like(carry), carry)
         if self.discrete:
-            logits = self._dist(params, obs, avail)
-            action = jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
-            return action, categorical_log_prob(logits, action)
-        mean, log_std = self._dist(params, obs, avail)
+            return self.module.apply(params, carry, obs, avail)
+        return self.module.apply(params, carry, obs)
+
+    def _sample_from(self, dist, key):
+        if self.discrete:
+            action = jax.random.categorical(key, dist, axis=-1).astype(jnp.int32)
+            return action, categorical_log_prob(dist, action)
+        mean, log_std = dist
         action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         return action, gaussian_log_prob(mean, log_std, action, self.action_mask)
 
-    def log_prob_entropy(self, params, obs, avail, action):
-        """One env's agents: `-> (log_prob [N], entropy [N])`."""
+    def _log_prob_entropy_of(self, dist, action):
         if self.discrete:
-            logits = self._dist(params, obs, avail)
-            return categorical_log_prob(logits, action), categorical_entropy(logits)
-        mean, log_std = self._dist(params, obs, avail)
+            return categorical_log_prob(dist, action), categorical_entropy(dist)
+        mean, log_std = dist
         return (gaussian_log_prob(mean, log_std, action, self.action_mask),
                 gaussian_entropy(log_std, self.action_mask))
+
+    def _mode_of(self, dist, avail):
+        if self.discrete:
+            return jnp.argmax(jnp.where(avail, dist, -jnp.inf), axis=-1).astype(jnp.int32)
+        return dist[0]
+
+    # -- feed-forward -----------------------------------------------------------------------
+    def sample(self, params, obs, avail, key):
+        """One env's agents: `obs [N, O], avail [N, K] -> (action, log_prob [N])`."""
+        return self._sample_from(self._dist(params, obs, avail), key)
+
+    def log_prob_entropy(self, params, obs, avail, action):
+        """One env's agents: `-> (log_prob [N], entropy [N])`."""
+        return self._log_prob_entropy_of(self._dist(params, obs, avail), action)
+
+    # -- with the hidden state (any policy) ---------------------------------------------------
+    def sample_step(self, params, carry, obs, avail, first, key):
+        """One env: `carry [N, H] | (), obs [N, O], avail [N, K], first []
+        -> (carry, action, log_prob [N])`."""
+        carry, dist = self._dist_step(params, carry, obs, avail, first)
+        action, log_prob = self._sample_from(dist, key)
+        return carry, action, log_prob
+
+    def log_prob_entropy_step(self, params, carry, obs, avail, first, action):
+        """One env: `-> (carry, log_prob [N], entropy [N])`."""
+        carry, dist = self._dist_step(params, carry, obs, avail, first)
+        log_prob, entropy = self._log_prob_entropy_of(dist, action)
+        return carry, log_prob, entropy
+
+    def mode_step(self, params, carry, obs, avail, first):
+        """One env: `-> (carry, deterministic action)`: the Gaussian mean (unclipped) or the
+        argmax over available actions."""
+        carry, dist = self._dist_step(params, carry, obs, avail, first)
+        return carry, self._mode_of(dist, avail)
+
+
+def sequence_log_prob_entropy(policy: Policy, params, carry0, obs, avail, action, first):
+    """Replay `T` steps of `E` envs from their stored initial hidden state, resetting it at
+    episode starts. `carry0 [E, N, H]`, `obs [T, E, N, O]`, `avail [T, E, N, K]`,
+    `action [T, E, N(, A)]`, `first [T, E]` -> `(log_prob [T, E, N], entropy [T, E, N])`."""
+    step = jax.vmap(policy.log_prob_entropy_step, in_axes=(None, 0, 0, 0, 0, 0))
+
+    def body(carry, xs):
+        o, av, f, a = xs
+        carry, log_prob, entropy = step(params, carry, o, av, f, a)
+        return carry, (log_prob, entropy)
+
+    _, (log_prob, entropy) = jax.lax.scan(body, carry0, (obs, avail, first, action))
+    return log_prob, entropy

@@ -8,16 +8,27 @@ Actor loss (the paper's Eq. for L_actor / L^dual_actor, minimised):
 
 with `A_i = A_tot` for every agent (global stream) or `A_i = A^loc_i` (local stream).
 Critic loss (normalised space, MAPPO): `0.5 mean max((V - R)^2, (V_clip - R)^2)`.
+
+Minibatches. Feed-forward actors: every epoch shuffles the `T * E` steps and splits them into
+`num_minibatches` of `minibatch_size`. Recurrent actors (`policy.recurrent`, ACTOR=gru; the
+PureJaxRL PPO-RNN scheme): the batch stays time-major `[T, E, ...]`; every epoch shuffles the
+ENVIRONMENTS and splits them into `num_minibatches` groups of `E / num_minibatches` envs, and each
+group's log-probs are recomputed by replaying its full `[T]` sequences from the hidden state the
+rollout started from (`PPOBatch.carry0`), resetting it at episode starts (`PPOBatch.first`), with
+gradients through the whole sequence. Before the first update this replay reproduces the
+rollout's log-probs, so the first minibatch's ratio is 1. The losses then see the group's
+`T * E / num_minibatches` steps flattened, exactly as in the feed-forward case.
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, NamedTuple
+from typing import Any, Callable, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
 from imap_jax.awbc import awbc_actor_loss
+from imap_jax.networks import sequence_log_prob_entropy
 
 ADV_EPS = 1e-8
 VAR_EPS = 1e-5
@@ -60,7 +71,8 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
 
 
 class PPOBatch(NamedTuple):
-    """Flattened training samples `[B, ...]` (B = T * E)."""
+    """Training samples: flattened `[B, ...]` (B = T * E) for feed-forward actors; time-major
+    `[T, E, ...]` (shapes below with `B` read as `T, E`) plus `first` and `carry0` for recurrent ones."""
 
     obs: jax.Array           # [B, N, O]
     avail: jax.Array         # [B, N, K]
@@ -71,6 +83,8 @@ class PPOBatch(NamedTuple):
     value_old: jax.Array     # [B] normalised critic output at collection
     target: jax.Array        # [B] normalised return target
     q_minus_v: jax.Array     # [B] Q_tot - V_tot (AWBC losses; zeros where unused)
+    first: Any = ()          # [T, E] bool episode starts (recurrent actors only)
+    carry0: Any = ()         # [E, N, H] actor hidden state at the rollout's start (recurrent only)
 
 
 def clipped_surrogate(log_prob, log_prob_old, advantage, clip_eps: float):
@@ -119,18 +133,54 @@ def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformat
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=1e-5))
 
 
+def env_minibatches(batch: PPOBatch, perm: jax.Array, num_minibatches: int) -> PPOBatch:
+    """Recurrent batch `[T, E, ...]` -> `[M, T, E/M, ...]`: the envs `perm [E]` in M groups
+    (`carry0 [E, N, H] -> [M, E/M, N, H]`)."""
+    num_envs = perm.shape[0]
+    per = num_envs // num_minibatches
+
+    def split_time_major(x):
+        x = x[:, perm]
+        return jnp.swapaxes(x.reshape((x.shape[0], num_minibatches, per) + x.shape[2:]), 0, 1)
+
+    carry0 = batch.carry0[perm].reshape((num_minibatches, per) + batch.carry0.shape[1:])
+    steps = jax.tree_util.tree_map(split_time_major, batch._replace(carry0=()))
+    return steps._replace(carry0=carry0)
+
+
+def flatten_steps(batch: PPOBatch) -> PPOBatch:
+    """Recurrent minibatch `[T, e, ...]` -> the losses' flat `[T * e, ...]` (no first / carry0)."""
+    steps = batch._replace(first=(), carry0=())
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), steps)
+
+
+def recurrent_log_prob_entropy(policy, actor_params, batch: PPOBatch):
+    """Replay a recurrent minibatch `[T, e, ...]` from `batch.carry0`: `-> ([T * e, N], [T * e, N])`."""
+    log_prob, entropy = sequence_log_prob_entropy(
+        policy, actor_params, batch.carry0, batch.obs, batch.avail, batch.action, batch.first)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+    return flat(log_prob), flat(entropy)
+
+
 def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
     """Build `update(params, opt_state, batch, key) -> (params, opt_state, metrics)`."""
     actor_tx = make_optimizer(config.lr, config.max_grad_norm)
     critic_tx = make_optimizer(config.lr, config.max_grad_norm)
     num_mb, mb = config.num_minibatches, config.minibatch_size
+    recurrent = policy.recurrent
 
     def actor_objective(actor_params, batch):
-        log_prob, entropy = jax.vmap(policy.log_prob_entropy, in_axes=(None, 0, 0, 0))(
-            actor_params, batch.obs, batch.avail, batch.action)
+        if recurrent:
+            log_prob, entropy = recurrent_log_prob_entropy(policy, actor_params, batch)
+            batch = flatten_steps(batch)
+        else:
+            log_prob, entropy = jax.vmap(policy.log_prob_entropy, in_axes=(None, 0, 0, 0))(
+                actor_params, batch.obs, batch.avail, batch.action)
         return policy_loss(log_prob, entropy, batch, config)
 
     def critic_objective(critic_params, batch):
+        if recurrent:
+            batch = flatten_steps(batch)
         value = jax.vmap(lambda s: critic_net.apply(critic_params, s))(batch.global_state)
         loss = config.value_coef * value_loss(value, batch.value_old, batch.target, config.value_clip)
         return loss, {"ppo/value_loss": loss}
@@ -147,8 +197,11 @@ def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
 
     def epoch(carry, key):
         params, opt, batch = carry
-        perm = jax.random.permutation(key, config.batch_size)
-        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((num_mb, mb) + x.shape[1:]), batch)
+        if recurrent:
+            shuffled = env_minibatches(batch, jax.random.permutation(key, config.num_envs), num_mb)
+        else:
+            perm = jax.random.permutation(key, config.batch_size)
+            shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((num_mb, mb) + x.shape[1:]), batch)
         (params, opt), metrics = jax.lax.scan(minibatch_step, (params, opt), shuffled)
         return (params, opt, batch), metrics
 

@@ -15,10 +15,17 @@ The episode buffer has two parts, both fixed-size arrays inside the jitted state
 
 `gather_episodes` copies chosen episodes out of the tape into `[P, L, ...]` arrays padded to the
 env's `episode_length` with a validity mask.
+
+Recurrent actors (`policy.recurrent`, ACTOR=gru): the agents' hidden state `[E, N, H]` lives in
+`RolloutState.actor_carry` (so it is checkpointed and carries over between iterations) and is
+reset to zeros at every episode's first step (`Transition.first`). The rollout also keeps the
+hidden state it started from in `RolloutState.start_carry`: with `first`, that is all PPO needs
+to replay the `[T]` sequences and recompute the collection log-probs exactly. For the MLP
+policy both are `()` (no leaves).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +48,7 @@ class Transition(NamedTuple):
     next_global_state: jax.Array  # [S]    s_{t+1} likewise
     episode_return: jax.Array     # []     dense return of the episode so far (final when done)
     episode_length: jax.Array     # []     int
+    first: Any = ()               # []     bool: o_t is an episode's first (recurrent actor; () for MLP)
 
     @property
     def done(self) -> jax.Array:
@@ -80,6 +88,8 @@ class RolloutState(NamedTuple):
     counter: jax.Array       # [] int32 run steps taken so far (the next tape row is counter % H)
     ep_start: jax.Array      # [E] int32 run step at which each env's current episode started
     ep_reward: jax.Array     # [E] sum of env rewards of each env's current episode
+    actor_carry: Any = ()    # [E, N, H] recurrent actor's hidden state now; () for the MLP actor
+    start_carry: Any = ()    # [E, N, H] its value when the last rollout started; () for MLP
 
 
 class EpisodeBatch(NamedTuple):
@@ -96,8 +106,10 @@ class EpisodeBatch(NamedTuple):
     features: jax.Array           # [P, F]
 
 
-def init_rollout_state(env, key, num_envs: int, tape_len: int, buffer_episodes: int) -> RolloutState:
-    """Reset `num_envs` envs and allocate an empty tape and index."""
+def init_rollout_state(env, key, num_envs: int, tape_len: int, buffer_episodes: int,
+                       actor_carry: Any = ()) -> RolloutState:
+    """Reset `num_envs` envs and allocate an empty tape and index; `actor_carry` is the recurrent
+    policy's `initial_carry(num_envs)` (`()` for the MLP policy)."""
     env_state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
     h, e, n = tape_len, num_envs, env.num_agents
     act_shape = (h, e, n) if env.discrete else (h, e, n, env.action_size)
@@ -119,7 +131,7 @@ def init_rollout_state(env, key, num_envs: int, tape_len: int, buffer_episodes: 
     )
     zeros_e = jnp.zeros((num_envs,), jnp.int32)
     return RolloutState(env_state, tape, index, jnp.zeros((), jnp.int32), zeros_e,
-                        jnp.zeros((num_envs,)))
+                        jnp.zeros((num_envs,)), actor_carry, actor_carry)
 
 
 def _write_tape(tape: EpisodeTape, row: jax.Array, tr: Transition) -> EpisodeTape:
@@ -148,15 +160,24 @@ def _write_index(index: EpisodeIndex, done, env_ids, start, length, sparse_ret, 
 
 
 def make_rollout(env, policy, num_steps: int):
-    """Build `rollout(actor_params, rollout_state, key) -> (rollout_state, Transition [T, E, ...])`."""
+    """Build `rollout(actor_params, rollout_state, key) -> (rollout_state, Transition [T, E, ...])`.
+
+    A recurrent policy steps its hidden state `rollout_state.actor_carry` (reset where `first`);
+    the returned state's `start_carry` is the hidden state this rollout started from."""
 
     def step(carry, key_t):
         actor_params, rs = carry
         es = rs.env_state
         num_envs = rs.ep_start.shape[0]
         keys = jax.random.split(key_t, num_envs)
-        action, log_prob = jax.vmap(policy.sample, in_axes=(None, 0, 0, 0))(
-            actor_params, es.obs, es.avail_actions, keys)
+        first = rs.ep_start == rs.counter
+        if policy.recurrent:
+            actor_carry, action, log_prob = jax.vmap(policy.sample_step, in_axes=(None, 0, 0, 0, 0, 0))(
+                actor_params, rs.actor_carry, es.obs, es.avail_actions, first, keys)
+        else:
+            actor_carry = rs.actor_carry
+            action, log_prob = jax.vmap(policy.sample, in_axes=(None, 0, 0, 0))(
+                actor_params, es.obs, es.avail_actions, keys)
         env_action = action if env.discrete else jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
         ns = jax.vmap(env.step)(es, env_action)
         tr = Transition(
@@ -164,6 +185,7 @@ def make_rollout(env, policy, num_steps: int):
             log_prob=log_prob, reward=ns.reward, terminated=ns.terminated, truncated=ns.truncated,
             next_obs=ns.final_obs, next_global_state=ns.final_global_state,
             episode_return=ns.metrics["episode_return"], episode_length=ns.metrics["episode_length"],
+            first=first if policy.recurrent else (),
         )
         done = tr.done
         tape_len = rs.tape.terminated.shape[0]
@@ -178,10 +200,12 @@ def make_rollout(env, policy, num_steps: int):
             env_state=ns, tape=tape, index=index, counter=next_counter,
             ep_start=jnp.where(done, next_counter, rs.ep_start),
             ep_reward=jnp.where(done, 0.0, ep_reward),
+            actor_carry=actor_carry, start_carry=rs.start_carry,
         )
         return (actor_params, rs), tr
 
     def rollout(actor_params, rollout_state, key):
+        rollout_state = rollout_state._replace(start_carry=rollout_state.actor_carry)
         (_, rollout_state), traj = jax.lax.scan(
             step, (actor_params, rollout_state), jax.random.split(key, num_steps))
         return rollout_state, traj

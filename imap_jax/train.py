@@ -68,7 +68,8 @@ class Trainer:
                               f"{env.episode_length} steps; set TAPE_LEN >= {2 * env.episode_length}.")
         self.buffer_episodes = config.buffer_episodes or 2 * config.num_envs
         hidden = (config.hidden, config.hidden)
-        self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init)
+        gru_hidden = config.gru_hidden if config.actor == "gru" else None
+        self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init, gru_hidden)
         self.critic = networks.Critic(hidden)
         self.rollout = make_rollout(env, self.policy, config.rollout_len)
         self.ppo_init, self.ppo_update = ppo.make_ppo_update(
@@ -81,8 +82,9 @@ class Trainer:
             self.policy.init(key_actor),
             self.critic.init(key_critic, jnp.zeros((self.env.state_size,))),
         )
-        rollout = init_rollout_state(self.env, key_env, self.config.num_envs, self.tape_len,
-                                     self.buffer_episodes)
+        num_envs = self.config.num_envs
+        rollout = init_rollout_state(self.env, key_env, num_envs, self.tape_len, self.buffer_episodes,
+                                     self.policy.initial_carry(num_envs))
         return TrainState(params, self.ppo_init(params), ppo.value_norm_init(),
                           self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32))
 
@@ -151,13 +153,15 @@ class Trainer:
         if not cfg.value_norm:
             raw_value = value
 
-        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
         batch = ppo.PPOBatch(
-            obs=flat(traj.obs), avail=flat(traj.avail), action=flat(traj.action),
-            log_prob=flat(traj.log_prob), advantage=flat(adv_agents),
-            global_state=flat(traj.global_state), value_old=flat(raw_value), target=flat(target),
-            q_minus_v=flat(rewards.q_minus_v),
+            obs=traj.obs, avail=traj.avail, action=traj.action, log_prob=traj.log_prob,
+            advantage=adv_agents, global_state=traj.global_state, value_old=raw_value,
+            target=target, q_minus_v=rewards.q_minus_v,
         )
+        if self.policy.recurrent:  # time-major [T, E] sequences, replayed from the start carry
+            batch = batch._replace(first=traj.first, carry0=state.rollout.start_carry)
+        else:
+            batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         key, key_ppo = jax.random.split(state.key)
         params, opt, ppo_metrics = self.ppo_update(state.params, state.opt, batch, key_ppo)
         metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics)

@@ -31,7 +31,7 @@ def test_overrides_are_case_insensitive_and_typed():
     (["TOTAL_STEPS=10"], "TOTAL_STEPS=10 is below one iteration"),
     (["LOCAL_DELTA=approx"], "LOCAL_DELTA=approx is unknown"),
     (["TIES=coin"], "TIES=coin is unknown"),
-    (["ACTOR=gru"], "ACTOR=gru is not implemented"),
+    (["ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=10", "MINIBATCH_SIZE=15"], "4 minibatches (NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide NUM_ENVS=6"),
     (["JUDGE=oracle"], "JUDGE=oracle is unknown"),
     (["EPOCS=3"], "EPOCS is not a config key"),
     (["LR=fast"], "LR=fast is not a number"),

@@ -1,0 +1,188 @@
+"""ACTOR=gru: the recurrent actor's reset and memory, PPO's replay of stored hidden states
+(ratio 1 before any update), jitted training on a toy and a combat scenario, config errors."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imap_jax import evaluate, networks, ppo
+from imap_jax.config import ConfigError, parse_overrides
+from imap_jax.rollout import init_rollout_state
+from imap_jax.train import Trainer
+
+EP_LEN, T, E = 5, 12, 4    # T not a multiple of EP_LEN: the second rollout starts mid-episode
+GRU = 8
+TINY = [f"NUM_ENVS={E}", f"ROLLOUT_LEN={T}", f"MINIBATCH_SIZE={2 * T}", "EPOCHS=2", "HIDDEN=16",
+        f"GRU_HIDDEN={GRU}", "RM_HIDDEN=16", "RM_STEPS=2", "RM_PAIRS=4", f"ENV_EPISODE_LENGTH={EP_LEN}",
+        "ACTOR=gru", f"TOTAL_STEPS={3 * T * E}"]
+TOL = 1e-5      # float32 replay vs rollout
+EXACT = 1e-7    # identical inputs and carry: the same numbers
+MOVED = 1e-5    # a real dependence (init output layer is scaled 0.01, so log-probs move little)
+
+
+def _config(env, *extra):
+    return parse_overrides([f"ENV={env}"] + TINY + list(extra))
+
+
+def _batch(traj, carry0):
+    """Time-major recurrent PPOBatch of a trajectory (advantages and targets are placeholders)."""
+    zeros = jnp.zeros(traj.reward.shape)
+    return ppo.PPOBatch(
+        obs=traj.obs, avail=traj.avail, action=traj.action, log_prob=traj.log_prob,
+        advantage=jnp.ones(traj.log_prob.shape), global_state=traj.global_state, value_old=zeros,
+        target=zeros, q_minus_v=zeros, first=traj.first, carry0=carry0)
+
+
+def _trained(trainer, iterations):
+    """Init and `iterations` training iterations in one jit: `-> (state0, state, metrics)`."""
+    def run(key):
+        state0 = trainer.init(key)
+        return (state0,) + trainer.chunk(state0, iterations)
+    return jax.device_get(jax.jit(run)(jax.random.PRNGKey(0)))
+
+
+@pytest.fixture(scope="module", params=["discrete-shared", "continuous-per-agent"])
+def rolled(request):
+    """Two consecutive jitted rollouts of a GRU policy; the second starts from a non-zero carry."""
+    if request.param == "discrete-shared":
+        trainer = Trainer(_config("toy_discrete", "ALGO=sparse_mappo"))
+    else:
+        trainer = Trainer(_config("toy_continuous", "SHARE_PARAMS=false", "ALGO=sparse_mappo"))
+    params, rs = jax.jit(lambda k0, k1: (trainer.policy.init(k0), init_rollout_state(
+        trainer.env, k1, E, trainer.tape_len, trainer.buffer_episodes, trainer.policy.initial_carry(E))))(
+        jax.random.PRNGKey(0), jax.random.PRNGKey(1))
+    rollout = jax.jit(trainer.rollout)
+    rs, _ = rollout(params, rs, jax.random.PRNGKey(2))
+    rs, traj = rollout(params, rs, jax.random.PRNGKey(3))
+    replay = jax.jit(lambda p, c, tr: networks.sequence_log_prob_entropy(
+        trainer.policy, p, c, tr.obs, tr.avail, tr.action, tr.first))
+    return trainer, params, rs, traj, replay
+
+
+def test_rollout_keeps_the_hidden_state_and_its_start(rolled):
+    trainer, _, rs, traj, _ = rolled
+    assert rs.actor_carry.shape == rs.start_carry.shape == (E, trainer.env.num_agents, GRU)
+    assert traj.first.shape == (T, E)
+    # first[t] is exactly "the previous step ended an episode" (and the run's very first step)
+    np.testing.assert_array_equal(traj.first[1:], traj.done[:-1])
+    assert np.any(np.abs(rs.start_carry) > 1e-3), "the second rollout should start from a live carry"
+
+
+def test_hidden_state_is_reset_at_episode_starts(rolled):
+    """At a first step the rollout's log-prob equals one computed from a zero carry, and a
+    garbage carry is ignored when the step is flagged first."""
+    trainer, params, _, traj, _ = rolled
+    pol = trainer.policy
+    step = jax.jit(jax.vmap(jax.vmap(pol.log_prob_entropy_step, in_axes=(None, 0, 0, 0, 0, 0)),
+                            in_axes=(None, 0, 0, 0, 0, 0)))
+    garbage = jnp.full(traj.obs.shape[:3] + (GRU,), 3.0)
+    zeros = jnp.zeros_like(garbage)
+    flagged = jnp.ones(traj.first.shape, bool)
+    _, lp_garbage_reset, _ = step(params, garbage, traj.obs, traj.avail, flagged, traj.action)
+    _, lp_zero, _ = step(params, zeros, traj.obs, traj.avail, ~flagged, traj.action)
+    first = np.asarray(traj.first)
+    assert first.sum() >= E
+    np.testing.assert_allclose(lp_zero, lp_garbage_reset, atol=TOL)
+    np.testing.assert_allclose(np.asarray(lp_zero)[first], np.asarray(traj.log_prob)[first], atol=TOL)
+    # elsewhere the rollout's log-probs came from a live carry, not a zero one
+    assert np.max(np.abs(np.asarray(lp_zero)[~first] - np.asarray(traj.log_prob)[~first])) > MOVED
+
+
+def test_actor_remembers_within_an_episode_and_forgets_across(rolled):
+    """Changing one observation changes later log-probs of the same episode only."""
+    trainer, params, rs, traj, replay = rolled
+    first = np.asarray(traj.first)
+    env = int(np.argmax(first.sum(axis=0) >= 2))          # an env with two episode starts
+    starts = np.flatnonzero(first[:, env])
+    assert len(starts) >= 2 and starts[1] - starts[0] >= 2
+    t0, t_next = starts[0], starts[1]
+    base, _ = replay(params, rs.start_carry, traj)
+    perturbed = traj._replace(obs=traj.obs.at[t0, env].add(1.0))
+    moved, _ = replay(params, rs.start_carry, perturbed)
+    diff = np.abs(np.asarray(moved) - np.asarray(base))     # [T, E, N]
+    assert diff[t0 + 1:t_next, env].max() > MOVED           # memory: later steps of the episode move
+    assert diff[t_next:, env].max() < EXACT                 # reset: the next episode does not
+    assert np.delete(diff, env, axis=1).max() < EXACT       # other envs untouched
+    assert diff[:t0, env].max() < EXACT                     # the past untouched
+
+
+def test_ppo_replay_reproduces_rollout_log_probs(rolled):
+    """Env-axis minibatches replayed from the stored start carry give ratio 1 before any update."""
+    trainer, params, rs, traj, _ = rolled
+    cfg = trainer.config
+    batch = _batch(traj, rs.start_carry)
+    mbs = ppo.env_minibatches(batch, jax.random.permutation(jax.random.PRNGKey(3), E), cfg.num_minibatches)
+    assert mbs.obs.shape[:3] == (cfg.num_minibatches, T, E // cfg.num_minibatches)
+    first_mb = jax.tree_util.tree_map(lambda x: x[0], mbs)
+    log_prob, _ = jax.jit(lambda p, b: ppo.recurrent_log_prob_entropy(trainer.policy, p, b))(params, first_mb)
+    stored = ppo.flatten_steps(first_mb).log_prob
+    np.testing.assert_allclose(log_prob, stored, atol=TOL)
+    _, metrics = ppo.ppo_actor_loss(log_prob, jnp.zeros_like(log_prob), ppo.flatten_steps(first_mb), cfg)
+    assert float(metrics["ppo/clip_frac"]) == 0.0
+    # the stored carry matters: replaying from zeros gets the steps before the first reset wrong
+    from_zero, _ = networks.sequence_log_prob_entropy(
+        trainer.policy, params, jnp.zeros_like(rs.start_carry), traj.obs, traj.avail, traj.action, traj.first)
+    assert np.max(np.abs(np.asarray(from_zero) - np.asarray(traj.log_prob))) > MOVED
+
+
+@pytest.fixture(scope="module")
+def toy_trained():
+    trainer = Trainer(_config("toy_discrete", "ALGO=imap"))
+    return (trainer,) + _trained(trainer, 3)
+
+
+def _changed(a, b):
+    leaves = zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+    return any(not np.allclose(x, y) for x, y in leaves)
+
+
+def _check_trained(trainer, state0, state, metrics, num_envs):
+    assert _changed(state0.params.actor, state.params.actor)
+    assert "GRUCell_0" in str(jax.tree_util.tree_structure(state.params.actor))
+    for name, value in metrics.items():
+        if not name.startswith("train/episode_"):
+            assert np.all(np.isfinite(value)), name
+    assert np.all(np.isfinite(jax.tree_util.tree_leaves(state.params.actor)[0]))
+    assert state.rollout.actor_carry.shape == (num_envs, trainer.env.num_agents, GRU)
+
+
+def test_gru_training_iterations_on_toy_discrete(toy_trained):
+    trainer, state0, state, metrics = toy_trained
+    _check_trained(trainer, state0, state, metrics, E)
+    assert int(state.iteration) == 3
+
+
+def test_gru_greedy_evaluation_carries_the_hidden_state(toy_trained):
+    trainer, _, state, _ = toy_trained
+    actor = jax.tree_util.tree_map(lambda x: x[None], state.params.actor)   # one seed
+    scores = evaluate.evaluate_params(trainer, actor, episodes=3)
+    assert scores["return"].shape == (1, 3) and np.all(np.isfinite(scores["return"]))
+
+
+def test_gru_training_iterations_on_combat():
+    trainer = Trainer(parse_overrides(
+        ["ENV=protoss_5_vs_5", "ALGO=sparse_mappo", "NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8",
+         "EPOCHS=1", "HIDDEN=16", f"GRU_HIDDEN={GRU}", "ENV_EPISODE_LENGTH=6", "ACTOR=gru",
+         "TOTAL_STEPS=32"]))
+    _check_trained(trainer, *_trained(trainer, 2), 2)
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6"],
+     "the 4 minibatches (NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide NUM_ENVS=6"),
+    (["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6"],
+     "set MINIBATCH_SIZE to ROLLOUT_LEN=4 times a divisor of NUM_ENVS (4, 8, 12, 24)"),
+    (["ENV=toy_discrete", "ACTOR=gru", "GRU_HIDDEN=0"], "GRU_HIDDEN=0 must be at least 1"),
+])
+def test_gru_config_errors(args, phrase):
+    with pytest.raises(ConfigError) as err:
+        parse_overrides(args)
+    assert phrase in str(err.value)
+
+
+def test_gru_config_accepts_env_groups_and_mlp_keeps_step_minibatches():
+    cfg = parse_overrides(["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=4",
+                           "MINIBATCH_SIZE=8"])
+    assert (cfg.num_minibatches, cfg.num_envs // cfg.num_minibatches) == (3, 2)
+    # the same minibatch split is fine for the MLP actor, which shuffles steps
+    parse_overrides(["ENV=toy_discrete", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6"])
