@@ -4,6 +4,7 @@
     make bench-envs TASKS=halfcheetah_2x3 BATCH=256,2048 STEPS=20
     make bench-envs MODE=drift                        # presets' deviation from faithful / native
     make bench-envs QUICK=1                           # one small batch, fewer repeats
+    make bench-envs MODE=options TASKS=halfcheetah_2x3 BATCH=1024   # solver / model options
 
 MODE=speed prints env steps/s (one env step = frame_skip physics steps) for
   native   MuJoCo C `mujoco.rollout` on THREADS (default 2) threads, same model and preset
@@ -16,6 +17,12 @@ compile call.
 MODE=drift compares each physics preset with native MuJoCo (float64, the XML's solver) and with
 the faithful preset: one-step reward error from the states of a native random trajectory, and
 the episode return of free-running episodes under the same actions from the same start.
+
+MODE=options times raw MJX (as `raw` above) under solver and model options that might buy speed
+(Jacobian layout, CG solver, 1-2 iterations, no implicit damping, an unrolled frame-skip loop)
+beside native MuJoCo at the default preset in the same run, with each option's one-step reward
+error against the default preset's from the same random states: which levers exist on this
+machine, and what each costs in fidelity.
 """
 from __future__ import annotations
 
@@ -32,7 +39,7 @@ import numpy as np
 from mujoco import mjx, rollout
 
 from envs import mamujoco
-from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS
+from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS, load_model
 from envs.mamujoco.tasks import hopper_healthy
 from timing import best_time
 
@@ -47,6 +54,7 @@ DEFAULTS = {
     "DRIFT_TASKS": "halfcheetah_2x3,hopper_3x1,swimmer_2x1,reacher_2x1",
     "DRIFT_STATES": "200",
     "DRIFT_EPISODES": "4",
+    "OPTION_STATES": "64",
 }
 
 
@@ -84,7 +92,7 @@ def native_steps_per_s(model, frame_skip, batch, steps, threads, repeats):
     return batch * steps / sec
 
 
-def raw_mjx_fn(model, frame_skip, batch, steps):
+def raw_mjx_fn(model, frame_skip, batch, steps, unroll=False):
     mx = mjx.put_model(model)
     d0 = mjx.make_data(mx).replace(time=jnp.zeros((), jnp.float32))
 
@@ -95,7 +103,7 @@ def raw_mjx_fn(model, frame_skip, batch, steps):
             d = mjx.step(mx, d)
             return d.replace(time=d.time.astype(jnp.float32)), None
 
-        return jax.lax.scan(sub, d, None, length=frame_skip)[0]
+        return jax.lax.scan(sub, d, None, length=frame_skip, unroll=frame_skip if unroll else 1)[0]
 
     def run(key):
         ds = jax.vmap(lambda _: d0)(jnp.arange(batch))
@@ -281,6 +289,80 @@ def drift(args):
                   f" {vs_fai:>10.3f} {ep_native.mean():>10.2f}", flush=True)
 
 
+# ------------------------------------------------------------------ options
+def _options():
+    """name -> (edit of an MjModel at the default preset, frame-skip unroll)."""
+    jac, dsbl = mujoco.mjtJacobian, mujoco.mjtDisableBit
+
+    def setter(**kw):
+        def edit(m):
+            for key, value in kw.items():
+                setattr(m.opt, key, value)
+        return edit
+
+    def no_eulerdamp(m):
+        m.opt.disableflags |= dsbl.mjDSBL_EULERDAMP
+
+    keep = setter()
+    return {
+        "default preset": (keep, 1),
+        "dense jacobian": (setter(jacobian=jac.mjJAC_DENSE), 1),
+        "sparse jacobian": (setter(jacobian=jac.mjJAC_SPARSE), 1),
+        "frame-skip unrolled": (keep, 0),
+        "CG solver": (setter(solver=mujoco.mjtSolver.mjSOL_CG), 1),
+        "2 iterations": (setter(iterations=2, ls_iterations=4), 1),
+        "1 iteration": (setter(iterations=1, ls_iterations=4), 1),
+        "no implicit damping": (no_eulerdamp, 1),
+    }
+
+
+def _one_step_velocity(model, frame_skip, qpos, qvel, ctrl):
+    """Forward velocity (the reward's main term) after one env step from each state, MJX."""
+    mx = mjx.put_model(model)
+    d0 = mjx.make_data(mx)
+
+    def one(q, v, u):
+        d = d0.replace(qpos=q, qvel=v, ctrl=u)
+        x0 = d.qpos[0]
+        d = jax.lax.fori_loop(0, frame_skip, lambda i, x: mjx.step(mx, x), d)
+        return (d.qpos[0] - x0) / (model.opt.timestep * frame_skip)
+
+    return np.asarray(jax.jit(jax.vmap(one))(qpos, qvel, ctrl))
+
+
+def options(args):
+    batch = int(args["BATCH"].split(",")[-1])
+    steps, repeats, threads = int(args["STEPS"]), int(args["REPEATS"]), int(args["THREADS"])
+    n_states = int(args["OPTION_STATES"])
+    print(f"raw MJX at {batch} envs under each option vs native MuJoCo at the default preset "
+          f"({DEFAULT_PHYSICS} {PHYSICS_PRESETS[DEFAULT_PHYSICS]}); error: one-step forward velocity "
+          f"vs the default preset from {n_states} random states")
+    head = f"{'task':16} {'option':22} {'env steps/s':>11} {'/native':>8} {'/default':>9} {'max err':>9}"
+    print(head)
+    print("-" * len(head))
+    for name in args["TASKS"].split(","):
+        env = mamujoco.make(name)
+        fs = env.task.frame_skip
+        native = native_steps_per_s(env.model, fs, batch, steps, threads, repeats)
+        rng = np.random.default_rng(0)
+        qpos = env.model.qpos0 + 0.1 * rng.standard_normal((n_states, env.model.nq))
+        qvel = 0.5 * rng.standard_normal((n_states, env.model.nv))
+        ctrl = rng.uniform(-1, 1, (n_states, env.model.nu))
+        reference, base = None, None
+        for label, (edit, unroll) in _options().items():
+            model = load_model(env.task, DEFAULT_PHYSICS)
+            edit(model)
+            fn = raw_mjx_fn(model, fs, batch, steps, unroll=bool(unroll == 0))
+            _, sec = best_time(lambda f=fn: f(jax.random.PRNGKey(0)), repeats)
+            rate = batch * steps / sec
+            vel = _one_step_velocity(model, fs, qpos, qvel, ctrl)
+            reference = vel if reference is None else reference
+            base = rate if base is None else base
+            print(f"{name:16} {label:22} {rate:>11.0f} {rate / native:>8.3f} {rate / base:>9.2f}"
+                  f" {np.max(np.abs(vel - reference)):>9.1e}", flush=True)
+        print(f"{name:16} {'native MuJoCo':22} {native:>11.0f} {1.0:>8.3f}")
+
+
 def main(argv):
     args = parse_args(argv)
     print(f"bench_envs MODE={args['MODE']} on {machine()}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
@@ -288,8 +370,10 @@ def main(argv):
         speed(args)
     elif args["MODE"] == "drift":
         drift(args)
+    elif args["MODE"] == "options":
+        options(args)
     else:
-        raise SystemExit(f"unknown MODE {args['MODE']!r}; valid: speed, drift")
+        raise SystemExit(f"unknown MODE {args['MODE']!r}; valid: speed, drift, options")
 
 
 if __name__ == "__main__":
