@@ -41,19 +41,33 @@ def _trained(trainer, iterations):
     return jax.device_get(jax.jit(run)(jax.random.PRNGKey(0)))
 
 
+@pytest.fixture(scope="module")
+def discrete():
+    """IMAP with the GRU actor (shared weights) on the discrete toy: the trainer, its initial
+    state and jitted `collect` / `learn` (the rollout fixture and the training test share them)."""
+    trainer = Trainer(_config("toy_discrete", "ALGO=imap", "EPOCHS=1", "RM_STEPS=1", "RM_PAIRS=2"))
+    collect = jax.jit(trainer.collect)
+    learn = jax.jit(lambda s, traj, pairs: trainer.learn(s, traj, pairs, *trainer.label(s, pairs)))
+    return trainer, jax.jit(trainer.init)(jax.random.PRNGKey(0)), collect, learn
+
+
 @pytest.fixture(scope="module", params=["discrete-shared", "continuous-per-agent"])
 def rolled(request):
     """Two consecutive jitted rollouts of a GRU policy; the second starts from a non-zero carry."""
     if request.param == "discrete-shared":
-        trainer = Trainer(_config("toy_discrete", "ALGO=sparse_mappo"))
+        trainer, state0, collect, _ = request.getfixturevalue("discrete")
+        params = state0.params.actor
+        state, _, _ = collect(state0)
+        state, traj, _ = collect(state)
+        rs = state.rollout
     else:
         trainer = Trainer(_config("toy_continuous", "SHARE_PARAMS=false", "ALGO=sparse_mappo"))
-    params, rs = jax.jit(lambda k0, k1: (trainer.policy.init(k0), init_rollout_state(
-        trainer.env, k1, E, trainer.tape_len, trainer.buffer_episodes, trainer.policy.initial_carry(E))))(
-        jax.random.PRNGKey(0), jax.random.PRNGKey(1))
-    rollout = jax.jit(trainer.rollout)
-    rs, _ = rollout(params, rs, jax.random.PRNGKey(2))
-    rs, traj = rollout(params, rs, jax.random.PRNGKey(3))
+        params, rs = jax.jit(lambda k0, k1: (trainer.policy.init(k0), init_rollout_state(
+            trainer.env, k1, E, trainer.tape_len, trainer.buffer_episodes, trainer.policy.initial_carry(E))))(
+            jax.random.PRNGKey(0), jax.random.PRNGKey(1))
+        rollout = jax.jit(trainer.rollout)
+        rs, _ = rollout(params, rs, jax.random.PRNGKey(2))
+        rs, traj = rollout(params, rs, jax.random.PRNGKey(3))
     replay = jax.jit(lambda p, c, tr: networks.sequence_log_prob_entropy(
         trainer.policy, p, c, tr.obs, tr.avail, tr.action, tr.first))
     return trainer, params, rs, traj, replay
@@ -126,9 +140,13 @@ def test_ppo_replay_reproduces_rollout_log_probs(rolled):
 
 
 @pytest.fixture(scope="module")
-def toy_trained():
-    trainer = Trainer(_config("toy_discrete", "ALGO=imap"))
-    return (trainer,) + _trained(trainer, 3)
+def toy_trained(discrete):
+    trainer, state0, collect, learn = discrete
+    state, history = state0, []
+    for _ in range(3):
+        state, metrics = learn(*collect(state))
+        history.append(jax.device_get(metrics))
+    return trainer, state0, state, jax.tree_util.tree_map(lambda *xs: np.stack(xs), *history)
 
 
 def _changed(a, b):
