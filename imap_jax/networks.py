@@ -338,6 +338,9 @@ class Policy:
         return self.module.init(key, *args)
 
     def _dist(self, params, obs, avail):
+        if self.recurrent:
+            raise TypeError("this policy is recurrent (ACTOR=gru): call sample_step / "
+                            "log_prob_entropy_step / mode_step with its hidden state.")
         if self.discrete:
             return self.module.apply(params, obs, avail)
         return self.module.apply(params, obs)

@@ -80,6 +80,8 @@ def test_rollout_keeps_the_hidden_state_and_its_start(rolled):
     # first[t] is exactly "the previous step ended an episode" (and the run's very first step)
     np.testing.assert_array_equal(traj.first[1:], traj.done[:-1])
     assert np.any(np.abs(rs.start_carry) > 1e-3), "the second rollout should start from a live carry"
+    with pytest.raises(TypeError, match="recurrent"):   # the carry-less API refuses, loudly
+        trainer.policy.sample(None, traj.obs[0, 0], traj.avail[0, 0], jax.random.PRNGKey(0))
 
 
 def test_hidden_state_is_reset_at_episode_starts(rolled):
