@@ -1,6 +1,7 @@
 """The paper's baselines on the shared pipeline: SL-MAPPO's BT ensemble (hand-computed loss with
 soft ties, ranks held-out synthetic pairs), Online-IPL's AWBC loss (hand-computed, clipped),
-a few jitted iterations of every variant on the toy tasks, and one-place variant registration.
+the paper's literal local delta in a few jitted iterations, and one-place variant registration.
+(Every variant on every real task: test_variants_*.py.)
 
 (`imap_ga == imap` with one agent of weight 1 is tested in test_train.py.)
 """
@@ -159,48 +160,21 @@ def test_awbc_loss_by_hand_with_clipping():
     assert np.isfinite(awbc.awbc_weights(jnp.array([1e6]), beta)).all()
 
 
-# -- every variant, a few jitted iterations ------------------------------------------------------------
+# -- the paper's literal local delta, a few jitted iterations ------------------------------------------
+# Every registered variant runs on every real task in test_variants_*.py (exact delta); here `imap`
+# runs with the paper's literal local delta on a toy task.
 
-# Every registered variant runs here once (a new Variant record is picked up with no edit), on the
-# toy task named below (default toy_continuous; one compile each, so one task each). `imap` runs
-# with the paper's literal local delta (the exact delta runs in test_train.py).
-TOY_ENV = {"imap_ga": "toy_discrete", "dense_mappo": "toy_discrete", "sl_mappo": "toy_discrete"}
-EXTRA = {"imap": ["LOCAL_DELTA=paper"], "sl_mappo": ["TIES=half"]}
-
-
-def _runs():
-    return [("imap_paper_delta" if name == "imap" else name, TOY_ENV.get(name, "toy_continuous"),
-             [f"ALGO={name}"] + EXTRA.get(name, [])) for name in algorithms.VARIANTS]
-
-
-RUNS = _runs()
-
-
-@pytest.mark.parametrize("run_id,env_name,extra", RUNS, ids=[f"{r}-{e}" for r, e, _ in RUNS])
-def test_variant_iterations(run_id, env_name, extra):
-    trainer = Trainer(parse_overrides([f"ENV={env_name}"] + TINY + extra))
+def test_paper_literal_delta_iterations_break_prop42():
+    trainer = Trainer(parse_overrides(["ENV=toy_continuous", "ALGO=imap", "LOCAL_DELTA=paper"] + TINY))
     state0 = trainer.init(jax.random.PRNGKey(0))
     state, metrics = jax.jit(lambda s: trainer.chunk(s, ITERS))(state0)
     metrics = jax.device_get(metrics)
     for name, value in metrics.items():
         if name not in ("train/episode_return", "train/episode_length"):
             assert np.isfinite(value).all(), name
-    assert (metrics["train/episodes"] > 0).all()
     assert _changed(state0.params.actor, state.params.actor)
-    assert int(state.iteration) == ITERS
-    if trainer.source.uses_preferences:
-        assert (metrics["rm/valid_pairs"] > 0).any()
-        assert _changed(state0.rm_state, state.rm_state)
-    else:
-        assert "rm/pref_loss" not in metrics
-    if run_id == "imap_paper_delta":       # n gamma != 1: the literal delta breaks Prop. 4.2
-        assert metrics["adv/prop42_gap"][-1] > 1e-3
-    if run_id == "sl_mappo":               # bounded ensemble-mean reward, no local stream
-        assert "adv/prop42_gap" not in metrics
-        assert (np.abs(metrics["train/reward_mean"]) < 1.0).all()
-    if run_id == "online_ipl":             # AWBC reads the IPL Q_tot - V_tot, not zeros
-        assert "ppo/clip_frac" not in metrics and "awbc/weight_mean" in metrics
-        assert not np.allclose(metrics["awbc/weight_mean"], 1.0)
+    assert (metrics["rm/valid_pairs"] > 0).any() and _changed(state0.rm_state, state.rm_state)
+    assert metrics["adv/prop42_gap"][-1] > 1e-3       # n gamma != 1: the literal delta breaks Prop. 4.2
 
 
 # -- adding a variant touches one place ------------------------------------------------------------------

@@ -7,7 +7,7 @@ import pytest
 import envs
 from variant_runs import MAMUJOCO_MORE, check_variant_run, run_every_variant
 
-TASKS = ["halfcheetah_2x3", "hopper_3x1", "reacher_2x1"]
+TASKS = ["halfcheetah_2x3", "hopper_3x1"]
 
 
 def test_the_two_files_cover_every_mamujoco_task():

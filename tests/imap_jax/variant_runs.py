@@ -21,9 +21,19 @@ from imap_jax.train import Trainer
 TINY = ["NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8", "EPOCHS=2", "HIDDEN=8", "RM_HIDDEN=8",
         "RM_STEPS=2", "RM_PAIRS=2", "ENV_EPISODE_LENGTH=4", "TOTAL_STEPS=32"]
 ITERS = 2
-MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1"]     # the tasks of test_variants_mamujoco_more.py
+MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1", "reacher_2x1"]     # the tasks of test_variants_mamujoco_more.py
 # Metrics that are NaN by design when no episode finished in an iteration.
 MAY_BE_NAN = ("train/episode_return", "train/episode_length")
+
+
+# These programs run a few tiny steps, so compile time is all that counts: LLVM's optimisation
+# level 0 compiles the MJX rollouts ~25% faster (same XLA graph, same semantics).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _compile(fn, *args):
+    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE (a compiled callable of the same args)."""
+    return jax.jit(fn).lower(*args).compile(FAST_COMPILE)
 
 
 def _changed(a, b) -> bool:
@@ -35,17 +45,19 @@ def run_every_variant(env_name: str, extra=()):
     trainers = {name: Trainer(parse_overrides([f"ENV={env_name}", f"ALGO={name}"] + TINY + list(extra)))
                 for name in algorithms.VARIANTS}
     collect = {}                                    # env reward mode -> one compiled collect
-    for t in trainers.values():
-        collect.setdefault(t.variant.env_reward, jax.jit(t.collect_from))
     out = {}
     for name, t in trainers.items():
-        label, learn = jax.jit(t.label), jax.jit(t.learn)
-        state0 = state = t.init(jax.random.PRNGKey(0))
+        key0 = jax.random.PRNGKey(0)
+        state0 = state = _compile(t.init, key0)(key0)   # jitted: eager MJX/combat resets cost more
+        if t.variant.env_reward not in collect:
+            collect[t.variant.env_reward] = _compile(t.collect_from, state.params.actor, state.rollout, state.key)
+        label, learn = jax.jit(t.label), None
         history = []
         for _ in range(ITERS):
             rollout, key, traj, pairs = collect[t.variant.env_reward](state.params.actor, state.rollout, state.key)
             state = state._replace(rollout=rollout, key=key)
             p, valid = label(state, pairs)
+            learn = learn or _compile(t.learn, state, traj, pairs, p, valid)
             state, metrics = learn(state, traj, pairs, p, valid)
             history.append(jax.device_get(metrics))
         metrics = {k: np.stack([h[k] for h in history]) for k in history[0]}
@@ -71,7 +83,10 @@ def check_variant_run(name, trainer, state0, state, metrics):
         assert "rm/pref_loss" not in metrics, name
     if "adv/prop42_gap" in metrics:               # IPL sources, exact local delta: Prop. 4.2 holds
         assert metrics["adv/prop42_gap"].max() < 1e-3, f"{name}: {metrics['adv/prop42_gap']}"
-    if trainer.variant.policy_loss == "awbc":
+    if trainer.variant.reward_source == "learned_bt":  # SL-MAPPO: the ensemble's bounded reward
+        assert (np.abs(metrics["train/reward_mean"]) < 1.0).all(), name
+    if trainer.variant.policy_loss == "awbc":          # AWBC reads the IPL Q_tot - V_tot, not zeros
         assert "awbc/weight_mean" in metrics and "ppo/clip_frac" not in metrics, name
+        assert not np.allclose(metrics["awbc/weight_mean"], 1.0), name
     else:
         assert "ppo/clip_frac" in metrics, name
