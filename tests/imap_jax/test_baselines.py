@@ -1,7 +1,7 @@
 """The paper's baselines on the shared pipeline: SL-MAPPO's BT ensemble (hand-computed loss with
 soft ties, ranks held-out synthetic pairs), Online-IPL's AWBC loss (hand-computed, clipped),
 the paper's literal local delta in a few jitted iterations, and one-place variant registration.
-(Every variant on every real task: test_variants_*.py.)
+(Every variant on every real task: tests/algorithms/.)
 
 (`imap_ga == imap` with one agent of weight 1 is tested in test_train.py.)
 """
@@ -161,7 +161,7 @@ def test_awbc_loss_by_hand_with_clipping():
 
 
 # -- the paper's literal local delta, a few jitted iterations ------------------------------------------
-# Every registered variant runs on every real task in test_variants_*.py (exact delta); here `imap`
+# Every registered variant runs on every real task in tests/algorithms/ (exact delta); here `imap`
 # runs with the paper's literal local delta on a toy task.
 
 def test_paper_literal_delta_iterations_break_prop42():

@@ -1,7 +1,9 @@
 """Every registered variant, a few jitted iterations on one real task, with one compiled rollout.
 
 Shared by test_variants_mamujoco.py, test_variants_mamujoco_more.py and test_variants_combat.py
-(separate files so that pytest-xdist's `--dist loadfile` spreads them over its workers).
+(separate files so that pytest-xdist's `--dist loadfile` spreads them over its workers; the
+folder sorts first so that these, the longest files, start first instead of ending the run on
+one worker).
 
 Compiling the env step dominates (MJX: ~15 s per rollout on 2 cores; the learning update of one
 variant: a few seconds), so the rollout is compiled once per task and env reward mode
