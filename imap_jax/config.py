@@ -69,7 +69,7 @@ class Config:
     log_std_init: float = -0.5
     # IPL reward model
     rm_lr: float = 3e-4
-    rm_hidden: int = 128  # not in the paper; 256 costs ~5x the update time on CPU (docs/trainer.md)
+    rm_hidden: int = 128  # not in the paper; 256 costs ~3x the update time on CPU (docs/trainer.md)
     rm_steps: int = 4
     rm_pairs: int = 8
     beta: float = 2.0

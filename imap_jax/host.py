@@ -36,7 +36,7 @@ import numpy as np
 from imap_jax import parallel
 from imap_jax.checkpoint import Checkpointer, write_json_atomic
 from imap_jax.config import Config
-from imap_jax.train import Runner, Trainer, _to_json, run_dir_for
+from imap_jax.train import Runner, Trainer
 
 FINITE_KEY = "finite"
 LOSS_MARK = "loss"          # metrics whose name contains this are the guarded losses
@@ -45,6 +45,16 @@ TB_DIR = "tb"
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"
 RETURN_KEY = "train/episode_return"
+
+
+def _to_json(value):
+    value = float(value)
+    return None if math.isnan(value) else value
+
+
+def run_dir_for(config: Config) -> Path:
+    stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
+    return Path(config.out_dir) / f"{config.env}_{config.algo}_{stamp}"
 
 
 class NonFiniteLoss(RuntimeError):

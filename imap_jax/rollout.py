@@ -171,13 +171,8 @@ def make_rollout(env, policy, num_steps: int):
         num_envs = rs.ep_start.shape[0]
         keys = jax.random.split(key_t, num_envs)
         first = rs.ep_start == rs.counter
-        if policy.recurrent:
-            actor_carry, action, log_prob = jax.vmap(policy.sample_step, in_axes=(None, 0, 0, 0, 0, 0))(
-                actor_params, rs.actor_carry, es.obs, es.avail_actions, first, keys)
-        else:
-            actor_carry = rs.actor_carry
-            action, log_prob = jax.vmap(policy.sample, in_axes=(None, 0, 0, 0))(
-                actor_params, es.obs, es.avail_actions, keys)
+        actor_carry, action, log_prob = jax.vmap(policy.sample_step, in_axes=(None, 0, 0, 0, 0, 0))(
+            actor_params, rs.actor_carry, es.obs, es.avail_actions, first, keys)
         env_action = action if env.discrete else jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
         ns = jax.vmap(env.step)(es, env_action)
         tr = Transition(

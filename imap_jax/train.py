@@ -14,9 +14,6 @@ checkpoints of the carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` tr
 """
 from __future__ import annotations
 
-import math
-import time
-from pathlib import Path
 from typing import Any, Dict, NamedTuple
 
 import jax
@@ -232,16 +229,6 @@ def host_judge_metrics(judge, num_seeds: int) -> Dict[str, jax.Array]:
     if log is None:
         return {}
     return {name: jnp.full((num_seeds,), value, jnp.float32) for name, value in log().items()}
-
-
-def _to_json(value):
-    value = float(value)
-    return None if math.isnan(value) else value
-
-
-def run_dir_for(config: Config) -> Path:
-    stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
-    return Path(config.out_dir) / f"{config.env}_{config.algo}_{stamp}"
 
 
 class Runner:
