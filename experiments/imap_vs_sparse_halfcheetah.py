@@ -12,8 +12,9 @@ preferences between episodes).
     .venv/bin/python experiments/imap_vs_sparse_halfcheetah.py ALGOS=imap,sparse_mappo,dense_mappo
 
 Any Config key overrides the reduced budget below. Extra keys: ALGOS (comma list). Prints both
-curves (mean over seeds, every `chunk_iters` iterations) and a final table; writes
-`runs/imap_vs_sparse_halfcheetah_<time>/` with each run's metrics and `results.json`.
+curves (mean over seeds, every `chunk_iters` iterations) and a final table with each seed's score;
+writes `runs/imap_vs_sparse_halfcheetah_<time>/` with each run's metrics, `results.json` (per-seed
+finals included) and `curves.png` (every seed's curve, thin, and the mean, thick, per algorithm).
 """
 from __future__ import annotations
 
@@ -50,6 +51,44 @@ def _final(curve):
     return float(np.mean([r for _, r in curve[-tail:]]))
 
 
+def per_seed(run_dir: Path):
+    """`(env_steps [I], returns [I, seeds])` from a run's metrics.jsonl (NaN where none finished)."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    steps = np.array([r["env_steps"] for r in rows])
+    rets = np.array([[np.nan if x is None else x for x in r["train/episode_return_per_seed"]] for r in rows])
+    return steps, rets
+
+
+def seed_finals(rets: np.ndarray):
+    """Each seed's score: mean return over the last FINAL_FRACTION of the iterations."""
+    tail = max(1, int(len(rets) * FINAL_FRACTION))
+    return [float(x) for x in np.nanmean(rets[-tail:], axis=0)]
+
+
+def plot(out: Path, algos):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for i, algo in enumerate(algos):
+        steps, rets = per_seed(out / algo)
+        keep = np.all(np.isfinite(rets), axis=1)          # iterations in which episodes finished
+        steps, rets = steps[keep], rets[keep]
+        color = f"C{i}"
+        for s in range(rets.shape[1]):
+            ax.plot(steps, rets[:, s], color=color, alpha=0.3, lw=0.8)
+        ax.plot(steps, rets.mean(axis=1), color=color, lw=2.2, label=f"{algo} (mean of {rets.shape[1]} seeds)")
+    ax.set_xlabel("env steps per seed")
+    ax.set_ylabel("dense episode return (training episodes)")
+    ax.set_title("halfcheetah_2x3, sparse (episodic) reward")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=120)
+    plt.close(fig)
+
+
 def main(argv):
     algos = DEFAULT_ALGOS
     overrides = []
@@ -75,12 +114,14 @@ def main(argv):
     stride = max(1, len(steps) // 20)
     for s in steps[::stride] + ([steps[-1]] if steps and steps[-1] not in steps[::stride] else []):
         print(f"{s:>9}  " + "  ".join(f"{curves[a].get(s, float('nan')):>14.1f}" for a in algos))
-    print("\nfinal (mean of the last 10% of the curve):")
+    print("\nfinal (mean of the last 10% of the curve; per seed: the last 10% of its iterations):")
+    finals = {a: seed_finals(per_seed(out / a)[1]) for a in algos}
     for a in algos:
-        print(f"  {a:>14}: {_final(results[a]['curve']):8.1f}")
+        print(f"  {a:>14}: {_final(results[a]['curve']):8.1f}   per seed {', '.join(f'{x:.1f}' for x in finals[a])}")
     (out / "results.json").write_text(json.dumps(
-        {a: {"final": _final(r["curve"]), **r} for a, r in results.items()}, indent=2))
-    print(f"wrote {out / 'results.json'}")
+        {a: {"final": _final(r["curve"]), "final_per_seed": finals[a], **r} for a, r in results.items()}, indent=2))
+    plot(out, algos)
+    print(f"wrote {out / 'results.json'} and {out / 'curves.png'}")
 
 
 if __name__ == "__main__":

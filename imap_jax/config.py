@@ -72,6 +72,9 @@ class Config:
     rm_hidden: int = 128  # not in the paper; 256 costs ~3x the update time on CPU (docs/trainer.md)
     rm_steps: int = 4
     rm_pairs: int = 8
+    rm_tau: float = 0.005       # Polyak rate of the reward model's target q/v (XQL); 1 = Algorithm 1 literal
+    rm_input_norm: bool = True  # LayerNorm on q_i / v_i inputs (not in the paper)
+    rm_out_scale: float = 0.01  # q_i / v_i output-layer init scale: implicit rewards start near 0
     beta: float = 2.0
     chi2_coef: float = 0.5
     local_chi2_coef: float = 0.0
@@ -131,11 +134,12 @@ class Config:
                     "gru_hidden", "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every",
                     "ckpt_keep"):
             need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
-        for key in ("lr", "rm_lr", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
+        for key in ("lr", "rm_lr", "rm_out_scale", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
                     "loss_limit"):
             need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
         for key in ("ent_coef", "value_coef", "chi2_coef", "local_chi2_coef", "value_clip"):
             need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
+        need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
         need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
         need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")
         need(self.batch_size % self.minibatch_size == 0,

@@ -37,15 +37,19 @@ def _orth(scale: float):
 
 
 class MLP(nn.Module):
-    """`[..., in] -> [..., out]`: tanh hidden layers, orthogonal init (sqrt 2 hidden, `out_scale` last)."""
+    """`[..., in] -> [..., out]`: tanh hidden layers, orthogonal init (sqrt 2 hidden, `out_scale` last);
+    `input_norm`: a LayerNorm on the input features first (MAPPO's feature normalisation)."""
 
     hidden: Sequence[int]
     out: int
     out_scale: float = 1.0
     activation: Callable = nn.tanh
+    input_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
+        if self.input_norm:
+            x = nn.LayerNorm()(x)
         for width in self.hidden:
             x = self.activation(nn.Dense(width, kernel_init=_orth(np.sqrt(2.0)))(x))
         return nn.Dense(self.out, kernel_init=_orth(self.out_scale))(x)
@@ -59,15 +63,16 @@ class AgentMLP(nn.Module):
     out_scale: float = 1.0
     shared: bool = True
     activation: Callable = nn.tanh
+    input_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         if self.shared:
-            return MLP(self.hidden, self.out, self.out_scale, self.activation)(x)
+            return MLP(self.hidden, self.out, self.out_scale, self.activation, self.input_norm)(x)
         per_agent = nn.vmap(
             MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0
         )
-        return per_agent(self.hidden, self.out, self.out_scale, self.activation)(x)
+        return per_agent(self.hidden, self.out, self.out_scale, self.activation, self.input_norm)(x)
 
 
 class GaussianActor(nn.Module):
@@ -193,14 +198,17 @@ class LocalQ(nn.Module):
     num_actions: int
     discrete: bool
     shared: bool = True
+    out_scale: float = 1.0
+    input_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action_in):
         if self.discrete:
-            q_all = AgentMLP(self.hidden, self.num_actions, 1.0, self.shared, nn.relu)(obs)
+            q_all = AgentMLP(self.hidden, self.num_actions, self.out_scale, self.shared, nn.relu,
+                             self.input_norm)(obs)
             return jnp.sum(q_all * action_in, axis=-1)
         x = jnp.concatenate([obs, action_in], axis=-1)
-        return AgentMLP(self.hidden, 1, 1.0, self.shared, nn.relu)(x)[..., 0]
+        return AgentMLP(self.hidden, 1, self.out_scale, self.shared, nn.relu, self.input_norm)(x)[..., 0]
 
 
 class LocalV(nn.Module):
@@ -208,10 +216,12 @@ class LocalV(nn.Module):
 
     hidden: Sequence[int]
     shared: bool = True
+    out_scale: float = 1.0
+    input_norm: bool = False
 
     @nn.compact
     def __call__(self, obs):
-        return AgentMLP(self.hidden, 1, 1.0, self.shared, nn.relu)(obs)[..., 0]
+        return AgentMLP(self.hidden, 1, self.out_scale, self.shared, nn.relu, self.input_norm)(obs)[..., 0]
 
 
 def _softplus_inverse(y: float) -> float:

@@ -66,6 +66,7 @@ class IPLState(NamedTuple):
     params: IPLParams
     q_opt: optax.OptState   # optimiser of (q, mixer)
     v_opt: optax.OptState   # optimiser of v
+    target: IPLParams       # Polyak copies (RM_TAU); equal to params when RM_TAU = 1
 
 
 def discounted_sum(x: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
@@ -108,10 +109,12 @@ class IPLRewardModel:
         self.chi2_coef = config.chi2_coef
         self.local_chi2_coef = config.local_chi2_coef
         self.ev_clip = config.ev_clip
+        self.tau = config.rm_tau
         self.num_agents = env.num_agents
         hidden = (config.rm_hidden, config.rm_hidden)
-        self.q_net = networks.LocalQ(hidden, env.num_actions, env.discrete, config.share_params)
-        self.v_net = networks.LocalV(hidden, config.share_params)
+        self.q_net = networks.LocalQ(hidden, env.num_actions, env.discrete, config.share_params,
+                                     config.rm_out_scale, config.rm_input_norm)
+        self.v_net = networks.LocalV(hidden, config.share_params, config.rm_out_scale, config.rm_input_norm)
         if config.mixer == "linear":
             self.mixer_net = networks.LinearMixer(env.num_agents, config.mixer_eps)
         else:
@@ -158,7 +161,7 @@ class IPLRewardModel:
             q=self.q_net.init(key_q, obs, act), v=self.v_net.init(key_v, obs),
             mixer=self.mixer_net.init(key_m, jnp.zeros((self.env.state_size,))),
         )
-        return IPLState(params, self.q_tx.init((params.q, params.mixer)), self.v_tx.init(params.v))
+        return IPLState(params, self.q_tx.init((params.q, params.mixer)), self.v_tx.init(params.v), params)
 
     # -- the pieces of the losses ---------------------------------------------------------------
     def implicit_rewards(self, params: IPLParams, obs, action, next_obs, global_state,
@@ -212,26 +215,39 @@ class IPLRewardModel:
         return extreme_v_loss(q_tot, v_tot, mask, self.beta, self.ev_clip)
 
     # -- Algorithm 1's reward-model step ---------------------------------------------------------
+    def _polyak(self, target, online):
+        if self.tau >= 1.0:
+            return online
+        return jax.tree_util.tree_map(lambda t, o: (1.0 - self.tau) * t + self.tau * o, target, online)
+
     def update_step(self, state: IPLState, episodes_a: EpisodeBatch, episodes_b: EpisodeBatch,
                     p_a_better, valid):
-        """One Q-step then one V-step on a minibatch of pairs."""
-        params = state.params
+        """One Q-step then one V-step on a minibatch of pairs.
+
+        Q-step: `R = Q_tot(online q, mixer) - gamma V_tot(target v)'`; V-step: online v towards
+        the soft maximum of the target q (mixed by the target mixer). After each step its networks'
+        targets move by `tau` (RM_TAU; 1 = the online networks themselves, Algorithm 1 as written).
+        """
+        params, target = state.params, state.target
         (_, metrics), grads = jax.value_and_grad(self.q_loss, has_aux=True)(
-            (params.q, params.mixer), params.v, episodes_a, episodes_b, p_a_better, valid)
+            (params.q, params.mixer), target.v, episodes_a, episodes_b, p_a_better, valid)
         updates, q_opt = self.q_tx.update(grads, state.q_opt)
         q_params, mixer_params = optax.apply_updates((params.q, params.mixer), updates)
+        target_q, target_mixer = self._polyak((target.q, target.mixer), (q_params, mixer_params))
 
         both = jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), episodes_a, episodes_b)
         both_valid = jnp.concatenate([valid, valid])
-        ev, v_grads = jax.value_and_grad(self.v_loss)(params.v, q_params, mixer_params, both, both_valid)
+        ev, v_grads = jax.value_and_grad(self.v_loss)(params.v, target_q, target_mixer, both, both_valid)
         v_updates, v_opt = self.v_tx.update(v_grads, state.v_opt)
         v_params = optax.apply_updates(params.v, v_updates)
+        target_v = self._polyak(target.v, v_params)
         metrics = dict(metrics, **{"rm/extreme_v": ev})
-        return IPLState(IPLParams(q_params, v_params, mixer_params), q_opt, v_opt), metrics
+        return IPLState(IPLParams(q_params, v_params, mixer_params), q_opt, v_opt,
+                        IPLParams(target_q, target_v, target_mixer)), metrics
 
     def rewards(self, state: IPLState, traj: Transition) -> RewardOut:
         """Implicit global and local rewards of a rollout batch `[T, E, ...]`."""
-        params = state.params
+        params = state.params._replace(v=state.target.v)   # the v the Q-step fitted R with
         reward, q_tot, q, v_next, (w, b) = self.implicit_rewards(
             params, traj.obs, traj.action, traj.next_obs, traj.global_state,
             traj.next_global_state, traj.terminated)

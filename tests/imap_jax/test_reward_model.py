@@ -134,30 +134,35 @@ def test_theorem_3_2_implicit_returns_match_true_returns_as_pairs_grow():
     assert many > few, (few, many)
 
 
+TOY_BASE = ["ENV=toy_continuous", "RM_HIDDEN=8", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32"]
+
+
+def _toy_episodes(env, k, p_=3, length=5):
+    """Random padded episodes `[3, 5, ...]` (lengths 5, 3, 4; one terminal step) for loss checks."""
+    n = env.num_agents
+    k1, k2, k3, k4 = jax.random.split(k, 4)
+    mask = jnp.arange(length)[None, :] < jnp.array([[5], [3], [4]])
+    return EpisodeBatch(
+        obs=jax.random.normal(k1, (p_, length, n, env.obs_size)),
+        action=jax.random.normal(k2, (p_, length, n, env.action_size)),
+        next_obs=jax.random.normal(k3, (p_, length, n, env.obs_size)),
+        global_state=jax.random.normal(k4, (p_, length, env.state_size)),
+        next_global_state=jax.random.normal(k4, (p_, length, env.state_size)) + 1.0,
+        terminated=jnp.zeros((p_, length), bool).at[1, 2].set(True), mask=mask,
+        sparse_return=jnp.zeros((p_,)), features=jnp.zeros((p_, 1)))
+
+
 def test_local_chi2_adds_coef_times_mean_squared_local_reward():
     """LOCAL_CHI2_COEF (an option, not in the paper) adds `c * mean_{t,i} r_{i,t}^2` to the Q-step
     loss over the valid pairs' steps, with `r_i = q_i - gamma (1 - term) v_i(o')` built by hand."""
     env = envs.make("toy_continuous")
-    base = ["ENV=toy_continuous", "RM_HIDDEN=8", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32"]
-    plain = IPLRewardModel(env, parse_overrides(base))
-    local = IPLRewardModel(env, parse_overrides(base + ["LOCAL_CHI2_COEF=0.3"]))
+    big = TOY_BASE + ["RM_OUT_SCALE=1"]   # O(1) local rewards, so the difference of losses is well conditioned
+    plain = IPLRewardModel(env, parse_overrides(big))
+    local = IPLRewardModel(env, parse_overrides(big + ["LOCAL_CHI2_COEF=0.3"]))
     state = plain.init(jax.random.PRNGKey(0))
-    p_, length, n = 3, 5, env.num_agents
+    n = env.num_agents
     keys = jax.random.split(jax.random.PRNGKey(1), 6)
-
-    def episodes(k):
-        k1, k2, k3, k4 = jax.random.split(k, 4)
-        mask = jnp.arange(length)[None, :] < jnp.array([[5], [3], [4]])
-        return EpisodeBatch(
-            obs=jax.random.normal(k1, (p_, length, n, env.obs_size)),
-            action=jax.random.normal(k2, (p_, length, n, env.action_size)),
-            next_obs=jax.random.normal(k3, (p_, length, n, env.obs_size)),
-            global_state=jax.random.normal(k4, (p_, length, env.state_size)),
-            next_global_state=jax.random.normal(k4, (p_, length, env.state_size)) + 1.0,
-            terminated=jnp.zeros((p_, length), bool).at[1, 2].set(True), mask=mask,
-            sparse_return=jnp.zeros((p_,)), features=jnp.zeros((p_, 1)))
-
-    ep_a, ep_b = episodes(keys[0]), episodes(keys[1])
+    ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
     p_better, valid = jnp.array([1.0, 0.0, 0.5]), jnp.array([True, False, True])
     qm = (state.params.q, state.params.mixer)
     loss0, _ = plain.q_loss(qm, state.params.v, ep_a, ep_b, p_better, valid)
@@ -171,3 +176,44 @@ def test_local_chi2_adds_coef_times_mean_squared_local_reward():
         squares += float(np.sum((r ** 2)[keep]))
         count += int(keep.sum()) * n
     np.testing.assert_allclose(float(loss1 - loss0), 0.3 * squares / count, rtol=1e-4)
+
+
+def test_target_networks_polyak_and_the_v_they_feed():
+    """RM_TAU < 1: after one (Q-step, V-step) every target leaf is `(1 - tau) old + tau new`, and
+    the rewards PPO sees use the target v (the one the Q-step fitted R against). RM_TAU = 1 keeps
+    the targets equal to the online networks (Algorithm 1 as written)."""
+    env = envs.make("toy_continuous")
+    tau = 0.1
+    model = IPLRewardModel(env, parse_overrides(TOY_BASE + [f"RM_TAU={tau}"]))
+    plain = IPLRewardModel(env, parse_overrides(TOY_BASE + ["RM_TAU=1"]))
+    state = model.init(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
+    p_better, valid = jnp.array([1.0, 0.0, 0.5]), jnp.array([True, True, True])
+    new, _ = jax.jit(model.update_step)(state, ep_a, ep_b, p_better, valid)
+    for old_t, online, target in zip(jax.tree_util.tree_leaves(state.target), jax.tree_util.tree_leaves(new.params),
+                                     jax.tree_util.tree_leaves(new.target)):
+        np.testing.assert_allclose(target, (1 - tau) * old_t + tau * online, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(jax.tree_util.tree_leaves(new.params.v)[0], jax.tree_util.tree_leaves(new.target.v)[0])
+    plain_new, _ = jax.jit(plain.update_step)(plain.init(jax.random.PRNGKey(0)), ep_a, ep_b, p_better, valid)
+    for online, target in zip(jax.tree_util.tree_leaves(plain_new.params), jax.tree_util.tree_leaves(plain_new.target)):
+        np.testing.assert_array_equal(online, target)
+    # rewards read the target v: swapping the online v for anything leaves them unchanged
+    from imap_jax.rollout import Transition
+    t_, e_ = 4, 2
+    k = jax.random.split(jax.random.PRNGKey(2), 4)
+    traj = Transition(
+        obs=jax.random.normal(k[0], (t_, e_, env.num_agents, env.obs_size)),
+        global_state=jax.random.normal(k[1], (t_, e_, env.state_size)),
+        avail=jnp.ones((t_, e_, env.num_agents, 1), bool),
+        action=jax.random.normal(k[2], (t_, e_, env.num_agents, env.action_size)),
+        log_prob=jnp.zeros((t_, e_, env.num_agents)), reward=jnp.zeros((t_, e_)),
+        terminated=jnp.zeros((t_, e_), bool), truncated=jnp.zeros((t_, e_), bool),
+        next_obs=jax.random.normal(k[3], (t_, e_, env.num_agents, env.obs_size)),
+        next_global_state=jax.random.normal(k[1], (t_, e_, env.state_size)) + 1.0,
+        episode_return=jnp.zeros((t_, e_)), episode_length=jnp.zeros((t_, e_), jnp.int32))
+    swapped = new._replace(params=new.params._replace(v=state.params.v))
+    np.testing.assert_array_equal(model.rewards(new, traj).global_reward, model.rewards(swapped, traj).global_reward)
+    by_hand, *_ = model.implicit_rewards(new.params._replace(v=new.target.v), traj.obs, traj.action, traj.next_obs,
+                                         traj.global_state, traj.next_global_state, traj.terminated)
+    np.testing.assert_allclose(model.rewards(new, traj).global_reward, by_hand, rtol=1e-6)

@@ -1,0 +1,124 @@
+"""How good are the implicit rewards? Per-seed diagnostics of the IPL reward model while it trains.
+
+Every `DIAG_EVERY` iterations (default: every host chunk) this collects one rollout batch per seed
+under the current policy (the training state is not changed) and prints, per seed:
+
+- `corr(R, r_env)`: correlation over steps of the implicit global reward `R_t` with the env's
+  dense step reward (which no learner sees under sparse rewards; it is recovered from the dense
+  episode return the env reports). Near 1: the reward model ranks steps as the task does.
+- per agent i: the mixer weight `w_i`, `corr(r_i, r_env)`, the std of the local reward `r_i`,
+  the std of the local advantage `A_i` (before advantage normalisation) and `corr(A_i, A_tot)`.
+  Local rewards whose state-dependent parts cancel across agents (BT and chi^2 constrain only
+  `sum_i w_i r_i`) show up as large `std r_i` with low `corr(A_i, A_tot)`.
+
+    .venv/bin/python experiments/reward_diagnostics.py                      # the reduced budget of
+    .venv/bin/python experiments/reward_diagnostics.py SEEDS=3 TOTAL_STEPS=480000 LOCAL_CHI2_COEF=0.5
+
+Any Config key overrides `experiments/imap_vs_sparse_halfcheetah.REDUCED_BUDGET`; `DIAG_EVERY=<iters>`.
+Writes `runs/reward_diagnostics_<time>/diagnostics.jsonl` (one line per seed and check) beside the run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
+from imap_jax import advantages  # noqa: E402
+from imap_jax.config import parse_overrides  # noqa: E402
+from imap_jax.host import run  # noqa: E402
+from imap_jax.train import Trainer  # noqa: E402
+
+
+def dense_step_reward(traj):
+    """The env's dense reward of each step from the running dense episode return.
+    `-> (r [T, E], valid [T, E])`; step 0 of the batch has no predecessor and is invalid."""
+    prev_ret = jnp.concatenate([jnp.zeros_like(traj.episode_return[:1]), traj.episode_return[:-1]])
+    prev_done = jnp.concatenate([jnp.ones_like(traj.done[:1]), traj.done[:-1]])
+    r = traj.episode_return - jnp.where(prev_done, 0.0, prev_ret)
+    valid = jnp.ones_like(r, bool).at[0].set(False)   # an episode's first step counts from 0: valid
+    return r, valid
+
+
+def _corr(x, y, mask):
+    m = mask.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(m), 1.0)
+    mx, my = jnp.sum(m * x) / n, jnp.sum(m * y) / n
+    cov = jnp.sum(m * (x - mx) * (y - my)) / n
+    sx = jnp.sqrt(jnp.sum(m * (x - mx) ** 2) / n)
+    sy = jnp.sqrt(jnp.sum(m * (y - my) ** 2) / n)
+    return cov / jnp.maximum(sx * sy, 1e-8)
+
+
+def make_diagnose(trainer: Trainer):
+    cfg = trainer.config
+
+    def diagnose(state):
+        """One seed's state -> dict of scalars / `[N]` per-agent arrays."""
+        _, _, traj, _ = trainer.collect_from(state.params.actor, state.rollout, state.key)
+        rewards = trainer.source.rewards(state.rm_state, traj)
+        r_env, valid = dense_step_reward(traj)
+        _, value = trainer._values(state.params.critic, state.value_norm, traj.global_state)
+        _, next_value = trainer._values(state.params.critic, state.value_norm, traj.next_global_state)
+        adv_tot, adv_local, _ = advantages.dual_advantages(
+            rewards, value, next_value, traj.terminated, traj.truncated, cfg.gamma, cfg.gae_lambda,
+            cfg.local_delta)
+        out = {"corr_R_env": _corr(rewards.global_reward, r_env, valid),
+               "R_std": jnp.std(rewards.global_reward), "A_tot_std": jnp.std(adv_tot)}
+        if rewards.local_reward is not None:
+            n = rewards.local_reward.shape[-1]
+            per = lambda f: jnp.stack([f(i) for i in range(n)])  # noqa: E731
+            out.update({
+                "w": jnp.mean(rewards.weights, axis=(0, 1)),
+                "corr_r_env": per(lambda i: _corr(rewards.local_reward[..., i], r_env, valid)),
+                "r_std": jnp.std(rewards.local_reward, axis=(0, 1)),
+                "A_std": jnp.std(adv_local, axis=(0, 1)),
+                "corr_A_Atot": per(lambda i: _corr(adv_local[..., i], adv_tot, valid)),
+            })
+        return out
+
+    return jax.jit(jax.vmap(diagnose))
+
+
+def main(argv):
+    every, overrides = None, []
+    for arg in argv:
+        if arg.lower().startswith("diag_every="):
+            every = int(arg.split("=", 1)[1])
+        else:
+            overrides.append(arg)
+    cfg = parse_overrides(list(REDUCED_BUDGET) + ["ALGO=imap"] + overrides)
+    every = every or cfg.chunk_iters
+    out = Path("runs") / f"reward_diagnostics_{time.strftime('%Y%m%d_%H%M%S', time.gmtime())}"
+    diagnose = make_diagnose(Trainer(cfg))
+    log_path = out / "diagnostics.jsonl"
+
+    def on_chunk(state, iteration):
+        if iteration % every:
+            return
+        d = jax.device_get(diagnose(state))
+        rows = [json.loads(line) for line in (out / "run" / "metrics.jsonl").read_text().splitlines()]
+        recent = np.array([r["train/episode_return_per_seed"] for r in rows[-every:]], dtype=float)
+        ret = np.nanmean(recent, axis=0)
+        with open(log_path, "a") as log:
+            for s in range(cfg.seeds):
+                row = {"iteration": iteration, "seed": s, "return": round(float(ret[s]), 2),
+                       **{k: np.asarray(v[s]).round(4).tolist() for k, v in d.items()}}
+                log.write(json.dumps(row) + "\n")
+                print(json.dumps(row), flush=True)
+
+    out.mkdir(parents=True, exist_ok=True)
+    summary = run(cfg, run_dir=out / "run", progress=False, on_chunk=on_chunk)
+    print(f"final return (mean over seeds) {summary['final_return']}; wrote {log_path}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,37 @@
+"""The helpers of the learning experiments: dense step rewards recovered from running returns,
+per-seed finals, and the curves figure (no training here)."""
+import json
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from experiments.imap_vs_sparse_halfcheetah import per_seed, plot, seed_finals  # noqa: E402
+from experiments.reward_diagnostics import dense_step_reward  # noqa: E402
+
+
+def test_dense_step_reward_from_running_episode_return():
+    # one env, steps rewards 1, 2, 3 | new episode 4, 5 (done after step 2)
+    ret = jnp.array([[1.0], [3.0], [6.0], [4.0], [9.0]])
+    done = jnp.array([[False], [False], [True], [False], [False]])
+    r, valid = dense_step_reward(SimpleNamespace(episode_return=ret, done=done))
+    np.testing.assert_allclose(r[1:, 0], [2.0, 3.0, 4.0, 5.0])
+    assert valid.tolist() == [[False], [True], [True], [True], [True]]
+
+
+def test_seed_finals_and_curves_figure(tmp_path):
+    rows = [{"env_steps": 100 * (i + 1),
+             "train/episode_return_per_seed": [None, None] if i % 2 else [float(i), -float(i)]}
+            for i in range(20)]
+    for algo in ("a", "b"):
+        (tmp_path / algo).mkdir()
+        (tmp_path / algo / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    steps, rets = per_seed(tmp_path / "a")
+    assert rets.shape == (20, 2) and np.isnan(rets[1]).all()
+    np.testing.assert_allclose(seed_finals(rets), [18.0, -18.0])   # last 10% = 2 rows, one finite
+    plot(tmp_path, ["a", "b"])
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
