@@ -206,12 +206,15 @@ def _place(state, sharding):
 
 
 def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, resume: bool = False,
-        on_chunk: Optional[Callable[[Any, int], None]] = None, mesh=None) -> Dict[str, Any]:
+        on_chunk: Optional[Callable[[Any, int], None]] = None, mesh=None,
+        runner: Optional[GuardedRunner] = None) -> Dict[str, Any]:
     """Train `config.seeds` seeds (sharded over `mesh`, default every device) in chunks.
 
     Writes `<run_dir>/{config.json, metrics.jsonl, tb/, checkpoints/, summary.json}`.
     `on_chunk(state, iteration)` runs after each chunk. With `resume=True` the run continues
-    from the newest checkpoint in `run_dir`. Raises `NonFiniteLoss` on a bad update.
+    from the newest checkpoint in `run_dir`. `runner`: a `GuardedRunner` of an equal config whose
+    compiled chunks are reused (e.g. a run and its resumption in one process). Raises
+    `NonFiniteLoss` on a bad update.
     """
     from tqdm import tqdm
 
@@ -220,7 +223,9 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     mesh = mesh or default_mesh(config.seeds)
     parallel.check_divisible(config.seeds, mesh.devices.size)
     sharding = parallel.seed_sharding(mesh)
-    runner = GuardedRunner(config)
+    if runner is not None and runner.config != config:
+        raise ValueError("run(runner=...) needs a runner built from the same config")
+    runner = runner or GuardedRunner(config)
     state = runner.init(jax.device_put(runner.keys(), sharding))
     ckpt = Checkpointer(run_dir / CKPT_DIR, keep=config.ckpt_keep)
     metrics_path = run_dir / METRICS_FILE

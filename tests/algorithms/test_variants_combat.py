@@ -6,7 +6,8 @@ would label nothing: the feature judge labels the pairs here (as recommended ear
 import pytest
 
 import envs
-from variant_runs import check_variant_run, run_every_variant
+from imap_jax import algorithms
+from variant_runs import DENSE_REWARD_TASKS, check_variant_run, run_every_variant, variants_for
 
 SCENARIOS = ["protoss_5_vs_5", "terran_10_vs_10", "zerg_10_vs_11"]
 
@@ -18,6 +19,8 @@ def test_the_scenarios_cover_every_race_and_size():
     sizes = {name.split("_", 1)[1] for name in combat}
     assert {s.split("_", 1)[0] for s in SCENARIOS} == races
     assert {s.split("_", 1)[1] for s in SCENARIOS} == sizes
+    # the dense-reward variants run on one scenario here (variant_runs.DENSE_REWARD_TASKS)
+    assert DENSE_REWARD_TASKS[1] in SCENARIOS and set(variants_for(DENSE_REWARD_TASKS[1])) == set(algorithms.VARIANTS)
 
 
 @pytest.mark.parametrize("env_name", SCENARIOS)

@@ -24,6 +24,16 @@ TINY = ["NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8", "EPOCHS=2", "HIDDEN=8
         "RM_STEPS=2", "RM_PAIRS=2", "ENV_EPISODE_LENGTH=4", "TOTAL_STEPS=32"]
 ITERS = 2
 MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1", "reacher_2x1"]     # the tasks of test_variants_mamujoco_more.py
+# Variants trained on the env's dense reward (dense_mappo, the upper bound that is not one of the
+# paper's methods) need a second compiled rollout per task, the most expensive program here; they
+# run on one MaMuJoCo task and one combat scenario, every other variant on every task.
+DENSE_REWARD_TASKS = ("halfcheetah_2x3", "protoss_5_vs_5")
+
+
+def variants_for(env_name: str):
+    """The registered variants that run on `env_name` (all but dense-reward ones off DENSE_REWARD_TASKS)."""
+    return [name for name, v in algorithms.VARIANTS.items()
+            if v.env_reward != "dense" or env_name in DENSE_REWARD_TASKS]
 # Metrics that are NaN by design when no episode finished in an iteration.
 MAY_BE_NAN = ("train/episode_return", "train/episode_length")
 
@@ -43,9 +53,9 @@ def _changed(a, b) -> bool:
 
 
 def run_every_variant(env_name: str, extra=()):
-    """`-> {variant: (trainer, state0, state, metrics [ITERS])}` for every registered variant."""
+    """`-> {variant: (trainer, state0, state, metrics [ITERS])}` for every variant of `variants_for`."""
     trainers = {name: Trainer(parse_overrides([f"ENV={env_name}", f"ALGO={name}"] + TINY + list(extra)))
-                for name in algorithms.VARIANTS}
+                for name in variants_for(env_name)}
     collect = {}                                    # env reward mode -> one compiled collect
     out = {}
     for name, t in trainers.items():

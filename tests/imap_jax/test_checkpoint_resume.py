@@ -54,11 +54,12 @@ def runs(tmp_path_factory):
     cfg = parse_overrides(["ENV=toy_continuous", "ALGO=imap", f"TOTAL_STEPS={ITERS * STEPS_PER_ITER}",
                            f"OUT_DIR={root}"] + TINY)
     straight, killed = root / "straight", root / "killed"
-    host.run(cfg, straight, progress=False)
+    runner = host.GuardedRunner(cfg)               # one set of compiled chunks for all three runs
+    host.run(cfg, straight, progress=False, runner=runner)
     with pytest.raises(Killed):
-        host.run(cfg, killed, progress=False, on_chunk=_kill_after(KILL_AT))
+        host.run(cfg, killed, progress=False, on_chunk=_kill_after(KILL_AT), runner=runner)
     before_resume = _rows(killed)
-    resumed_summary = host.run(host.config_of(killed), killed, progress=False, resume=True)
+    resumed_summary = host.run(host.config_of(killed), killed, progress=False, resume=True, runner=runner)
     like = jax.eval_shape(jax.vmap(Trainer(cfg).init), jax.random.split(jax.random.PRNGKey(0), 2))
     like = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), like)
     return cfg, straight, killed, before_resume, resumed_summary, like

@@ -91,7 +91,9 @@ def test_halfcheetah_vmapped_seeds():
                            "MINIBATCH_SIZE=16", "EPOCHS=1", "HIDDEN=16", "RM_HIDDEN=16", "RM_STEPS=1",
                            "RM_PAIRS=2", "ENV_EPISODE_LENGTH=16", "TOTAL_STEPS=64"])
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.seeds)
-    state, metrics = jax.jit(jax.vmap(make_train(cfg)))(keys)
+    # a tiny run: compile time is all that counts, so LLVM optimisation level 0 (same XLA graph)
+    fast = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+    state, metrics = jax.jit(jax.vmap(make_train(cfg))).lower(keys).compile(fast)(keys)
     metrics = jax.device_get(metrics)
     assert metrics["train/episodes"].shape == (2, 2)
     assert (metrics["train/episodes"] == 2).all()                 # 2 envs x one 16-step episode per iteration
