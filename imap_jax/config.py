@@ -75,6 +75,7 @@ class Config:
     rm_tau: float = 0.005       # Polyak rate of the reward model's target q/v (XQL); 1 = Algorithm 1 literal
     rm_input_norm: bool = True  # LayerNorm on q_i / v_i inputs (not in the paper)
     rm_out_scale: float = 0.01  # q_i / v_i output-layer init scale: implicit rewards start near 0
+    rm_v_data: str = "rollout"  # V-step data: "rollout" (collected transitions D, the paper) | "pairs"
     beta: float = 2.0
     chi2_coef: float = 0.5
     local_chi2_coef: float = 0.0
@@ -139,6 +140,11 @@ class Config:
             need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
         for key in ("ent_coef", "value_coef", "chi2_coef", "local_chi2_coef", "value_clip"):
             need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
+        need(self.rm_v_data in ("pairs", "rollout"),
+             f"RM_V_DATA={self.rm_v_data} is unknown; choose pairs or rollout.")
+        need(self.rm_v_data != "rollout" or self.rollout_len % self.rm_steps == 0,
+             f"RM_V_DATA=rollout splits the ROLLOUT_LEN={self.rollout_len} steps of the batch into RM_STEPS="
+             f"{self.rm_steps} V-step minibatches; pick RM_STEPS dividing {self.rollout_len}.")
         need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
         need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
         need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")

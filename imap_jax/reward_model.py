@@ -101,6 +101,7 @@ class IPLRewardModel:
 
     uses_preferences = True
     has_local = True
+    has_v_step = True      # RM_V_DATA=rollout can feed its V-step collected transitions
 
     def __init__(self, env, config):
         self.env = env
@@ -206,13 +207,15 @@ class IPLRewardModel:
 
     def v_loss(self, v_params, q_params, mixer_params, episodes: EpisodeBatch, valid):
         """V-step (Extreme-V) loss on the steps of `episodes` (`[P', L, ...]`)."""
-        q = self.local_q(q_params, episodes.obs, episodes.action)
-        v = self.local_v(v_params, episodes.obs)
-        w, b = self.mixer_weights(jax.lax.stop_gradient(mixer_params), episodes.global_state)
-        q_tot = networks.mix((w, b), q)
-        v_tot = networks.mix((w, b), v)
-        mask = episodes.mask & valid[:, None]
-        return extreme_v_loss(q_tot, v_tot, mask, self.beta, self.ev_clip)
+        return self.v_loss_on(v_params, q_params, mixer_params, episodes.obs, episodes.action,
+                              episodes.global_state, episodes.mask & valid[:, None])
+
+    def v_loss_on(self, v_params, q_params, mixer_params, obs, action, global_state, mask):
+        """Extreme-V loss on any steps: `obs [..., N, O]`, `action`, `global_state [..., S]`, `mask [...]`."""
+        q = self.local_q(q_params, obs, action)
+        v = self.local_v(v_params, obs)
+        w, b = self.mixer_weights(jax.lax.stop_gradient(mixer_params), global_state)
+        return extreme_v_loss(networks.mix((w, b), q), networks.mix((w, b), v), mask, self.beta, self.ev_clip)
 
     # -- Algorithm 1's reward-model step ---------------------------------------------------------
     def _polyak(self, target, online):
@@ -221,8 +224,9 @@ class IPLRewardModel:
         return jax.tree_util.tree_map(lambda t, o: (1.0 - self.tau) * t + self.tau * o, target, online)
 
     def update_step(self, state: IPLState, episodes_a: EpisodeBatch, episodes_b: EpisodeBatch,
-                    p_a_better, valid):
-        """One Q-step then one V-step on a minibatch of pairs.
+                    p_a_better, valid, transitions=None):
+        """One Q-step then one V-step on a minibatch of pairs (the V-step on `transitions`
+        `(obs [M, N, O], action [M, N, ...], global_state [M, S])` instead when given).
 
         Q-step: `R = Q_tot(online q, mixer) - gamma V_tot(target v)'`; V-step: online v towards
         the soft maximum of the target q (mixed by the target mixer). After each step its networks'
@@ -235,9 +239,14 @@ class IPLRewardModel:
         q_params, mixer_params = optax.apply_updates((params.q, params.mixer), updates)
         target_q, target_mixer = self._polyak((target.q, target.mixer), (q_params, mixer_params))
 
-        both = jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), episodes_a, episodes_b)
-        both_valid = jnp.concatenate([valid, valid])
-        ev, v_grads = jax.value_and_grad(self.v_loss)(params.v, target_q, target_mixer, both, both_valid)
+        if transitions is None:           # RM_V_DATA=pairs: the steps of both episodes of every pair
+            both = jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), episodes_a, episodes_b)
+            both_valid = jnp.concatenate([valid, valid])
+            ev, v_grads = jax.value_and_grad(self.v_loss)(params.v, target_q, target_mixer, both, both_valid)
+        else:                             # RM_V_DATA=rollout: a minibatch of collected transitions (D)
+            obs, action, global_state = transitions
+            ev, v_grads = jax.value_and_grad(self.v_loss_on)(
+                params.v, target_q, target_mixer, obs, action, global_state, jnp.ones(obs.shape[:-2], bool))
         v_updates, v_opt = self.v_tx.update(v_grads, state.v_opt)
         v_params = optax.apply_updates(params.v, v_updates)
         target_v = self._polyak(target.v, v_params)

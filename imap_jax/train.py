@@ -107,19 +107,28 @@ class Trainer:
         return preferences.label_pairs_in_jit(self.judge, state.rollout.index, pairs)
 
     # -- learn: reward model -> advantages -> PPO --------------------------------------------------
-    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid):
+    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid, traj: Transition):
         rs = state.rollout
         max_len = self.env.episode_length
+        on_rollout = self.config.rm_v_data == "rollout" and getattr(self.source, "has_v_step", False)
 
         def step(rm_state, xs):
-            a, b, p, ok = xs
+            a, b, p, ok, transitions = xs
             ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
             ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
+            if on_rollout:
+                return self.source.update_step(rm_state, ep_a, ep_b, p, ok, transitions)
             return self.source.update_step(rm_state, ep_a, ep_b, p, ok)
 
         if not self.source.uses_preferences:
             return state.rm_state, {}
-        rm_state, metrics = jax.lax.scan(step, state.rm_state, (pairs.a, pairs.b, p_a_better, valid))
+        transitions = None
+        if on_rollout:   # the rollout batch [T, E] split into rm_steps minibatches of collected steps
+            steps = self.config.rm_steps
+            split = lambda x: x.reshape((steps, -1) + x.shape[2:])  # noqa: E731
+            transitions = (split(traj.obs), split(traj.action), split(traj.global_state))
+        xs = (pairs.a, pairs.b, p_a_better, valid, transitions)
+        rm_state, metrics = jax.lax.scan(step, state.rm_state, xs)
         return rm_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
     def _values(self, critic_params, vn, global_state):
@@ -130,7 +139,7 @@ class Trainer:
         """`-> (state, metrics)`; labels from any judge (in jit or host)."""
         cfg = self.config
         valid = jnp.logical_and(valid, pairs.usable)
-        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid)
+        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid, traj)
         rewards = self.source.rewards(rm_state, traj)
 
         raw_value, value = self._values(state.params.critic, state.value_norm, traj.global_state)

@@ -217,3 +217,35 @@ def test_target_networks_polyak_and_the_v_they_feed():
     by_hand, *_ = model.implicit_rewards(new.params._replace(v=new.target.v), traj.obs, traj.action, traj.next_obs,
                                          traj.global_state, traj.next_global_state, traj.terminated)
     np.testing.assert_allclose(model.rewards(new, traj).global_reward, by_hand, rtol=1e-6)
+
+
+def test_v_step_on_collected_transitions():
+    """RM_V_DATA=rollout: the V-step is one Adam step of the Extreme-V loss on the given collected
+    transitions (not on the pairs' episodes); the Q-step is unchanged. Bad RM_STEPS fail in the config."""
+    import pytest
+
+    from imap_jax.config import ConfigError
+
+    env = envs.make("toy_continuous")
+    model = IPLRewardModel(env, parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_TAU=1"]))
+    state = model.init(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
+    p_better, valid = jnp.array([1.0, 0.0, 0.5]), jnp.array([True, True, True])
+    m, n = 12, env.num_agents
+    transitions = (jax.random.normal(keys[2], (m, n, env.obs_size)),
+                   jax.random.normal(keys[3], (m, n, env.action_size)),
+                   jax.random.normal(keys[4], (m, env.state_size)))
+    on_d, _ = model.update_step(state, ep_a, ep_b, p_better, valid, transitions)
+    on_pairs, _ = model.update_step(state, ep_a, ep_b, p_better, valid)
+    for x, y in zip(jax.tree_util.tree_leaves(on_d.params.q), jax.tree_util.tree_leaves(on_pairs.params.q)):
+        np.testing.assert_array_equal(x, y)                      # same Q-step
+    grads = jax.grad(model.v_loss_on)(state.params.v, on_d.params.q, on_d.params.mixer, *transitions,
+                                      jnp.ones((m,), bool))
+    updates, _ = model.v_tx.update(grads, state.v_opt)
+    by_hand = optax.apply_updates(state.params.v, updates)
+    for x, y in zip(jax.tree_util.tree_leaves(on_d.params.v), jax.tree_util.tree_leaves(by_hand)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(jax.tree_util.tree_leaves(on_d.params.v)[0], jax.tree_util.tree_leaves(on_pairs.params.v)[0])
+    with pytest.raises(ConfigError, match="RM_STEPS"):
+        parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_STEPS=3"])
