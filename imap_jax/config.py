@@ -142,9 +142,9 @@ class Config:
             need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
         need(self.rm_v_data in ("pairs", "rollout"),
              f"RM_V_DATA={self.rm_v_data} is unknown; choose pairs or rollout.")
-        need(self.rm_v_data != "rollout" or self.rollout_len % self.rm_steps == 0,
-             f"RM_V_DATA=rollout splits the ROLLOUT_LEN={self.rollout_len} steps of the batch into RM_STEPS="
-             f"{self.rm_steps} V-step minibatches; pick RM_STEPS dividing {self.rollout_len}.")
+        need(self.rm_v_data != "rollout" or self.batch_size >= self.rm_steps,
+             f"RM_V_DATA=rollout splits the NUM_ENVS*ROLLOUT_LEN={self.batch_size} collected steps into "
+             f"RM_STEPS={self.rm_steps} V-step minibatches; lower RM_STEPS to at most {self.batch_size}.")
         need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
         need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
         need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")

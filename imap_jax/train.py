@@ -123,9 +123,10 @@ class Trainer:
         if not self.source.uses_preferences:
             return state.rm_state, {}
         transitions = None
-        if on_rollout:   # the rollout batch [T, E] split into rm_steps minibatches of collected steps
+        if on_rollout:   # the rollout batch [T, E] in rm_steps equal minibatches (remainder dropped)
             steps = self.config.rm_steps
-            split = lambda x: x.reshape((steps, -1) + x.shape[2:])  # noqa: E731
+            size = self.config.batch_size // steps
+            split = lambda x: x.reshape((-1,) + x.shape[2:])[:steps * size].reshape((steps, size) + x.shape[2:])  # noqa: E731
             transitions = (split(traj.obs), split(traj.action), split(traj.global_state))
         xs = (pairs.a, pairs.b, p_a_better, valid, transitions)
         rm_state, metrics = jax.lax.scan(step, state.rm_state, xs)

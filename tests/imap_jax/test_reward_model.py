@@ -248,4 +248,4 @@ def test_v_step_on_collected_transitions():
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
     assert not np.allclose(jax.tree_util.tree_leaves(on_d.params.v)[0], jax.tree_util.tree_leaves(on_pairs.params.v)[0])
     with pytest.raises(ConfigError, match="RM_STEPS"):
-        parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_STEPS=3"])
+        parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_STEPS=65"])      # batch 4 x 16 = 64 steps
