@@ -244,9 +244,10 @@ class IPLRewardModel:
             both_valid = jnp.concatenate([valid, valid])
             ev, v_grads = jax.value_and_grad(self.v_loss)(params.v, target_q, target_mixer, both, both_valid)
         else:                             # RM_V_DATA=rollout: a minibatch of collected transitions (D)
-            obs, action, global_state = transitions
+            obs, action, global_state = transitions   # no labelled pair this round: no V-step either
+            mask = jnp.broadcast_to(jnp.any(valid), obs.shape[:-2])
             ev, v_grads = jax.value_and_grad(self.v_loss_on)(
-                params.v, target_q, target_mixer, obs, action, global_state, jnp.ones(obs.shape[:-2], bool))
+                params.v, target_q, target_mixer, obs, action, global_state, mask)
         v_updates, v_opt = self.v_tx.update(v_grads, state.v_opt)
         v_params = optax.apply_updates(params.v, v_updates)
         target_v = self._polyak(target.v, v_params)
