@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs  # noqa: E402
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
-from imap_jax import algorithms  # noqa: E402
+from imap_jax import algorithms, networks  # noqa: E402
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.reward_model import discounted_sum  # noqa: E402
 from imap_jax.rollout import gather_episodes  # noqa: E402
@@ -93,7 +93,7 @@ def fit(config, data, steps: int, report: int, key):
         params = rm.params._replace(v=rm.target.v)
         r, q_tot, q, v_next, (w, b) = source.implicit_rewards(
             params, ep.obs, ep.action, ep.next_obs, ep.global_state, ep.next_global_state, ep.terminated)
-        v_tot = jnp.sum(w * v_next, axis=-1) + b          # V_tot(s_{t+1}) (linear mixer)
+        v_tot = networks.mix((w, b), v_next)              # V_tot(s_{t+1}) (linear mixer)
         return discounted_sum(r, ep.mask, config.gamma), q_tot, v_tot
 
     ret = np.asarray(data.sparse_return[num_train:])

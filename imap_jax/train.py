@@ -116,9 +116,8 @@ class Trainer:
             a, b, p, ok, transitions = xs
             ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
             ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
-            if on_rollout:
-                return self.source.update_step(rm_state, ep_a, ep_b, p, ok, transitions)
-            return self.source.update_step(rm_state, ep_a, ep_b, p, ok)
+            extra = (transitions,) if on_rollout else ()     # sources without a V-step take none
+            return self.source.update_step(rm_state, ep_a, ep_b, p, ok, *extra)
 
         if not self.source.uses_preferences:
             return state.rm_state, {}
