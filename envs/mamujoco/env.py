@@ -1,11 +1,16 @@
-"""Multi-agent MJX MuJoCo environment (the `EnvState` contract of `envs/core.py`).
+"""Multi-agent MuJoCo environment (the `EnvState` contract of `envs/core.py`), on two engines.
 
-One env step = `frame_skip` calls of `mjx.step` on the Gymnasium model, then reward, termination,
+One env step = `frame_skip` physics steps of the Gymnasium model, then reward, termination,
 observations (one static gather from a small physics feature vector) and an auto-reset that
 selects between the stepped state and a freshly drawn reset state with `jnp.where`.
 
-The physics state carried between steps is only `qpos`, `qvel` and the solver warm start
-`qacc_warmstart`; everything else in `mjx.Data` is recomputed by `mjx.step`.
+Physics backends (`physics=`):
+  "native"    the MuJoCo C engine itself (float64, the XML's solver), called from inside the
+              compiled program through `envs/mamujoco/native.py`; carries the float64 state
+              bit-exactly, so trajectories are MaMuJoCo's.
+  "faithful", "fast", "fastest"   MJX (float32) with the XML's solver settings or fewer solver
+              iterations (`PHYSICS_PRESETS`); carries `qpos`, `qvel` and the warm start.
+  "auto"      (default) native on a CPU backend, MJX "fast" on GPU/TPU.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs.core import EnvState, agent_ids, select_tree, unknown_name, update_episode_metrics
+from envs.mamujoco.native import NativeData, NativePhysics, NativePhysicsState
 from envs.mamujoco.partitions import action_slots, agent_slots, padded_index, slot_index
 from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY, Task
 
@@ -31,8 +37,23 @@ PHYSICS_PRESETS: Dict[str, Tuple[int, int] | None] = {
     "fast": (4, 8),
     "fastest": (1, 4),
 }
-DEFAULT_PHYSICS = "fast"
+NATIVE = "native"
+AUTO = "auto"
+PHYSICS_CHOICES = (AUTO, NATIVE) + tuple(PHYSICS_PRESETS)
+DEFAULT_PHYSICS = AUTO
+ACCELERATOR_PHYSICS = "fast"  # what "auto" picks on GPU/TPU
 REWARD_MODES = ("dense", "sparse")
+
+
+def resolve_physics(physics: str, backend: str | None = None) -> str:
+    """The backend or preset `physics` stands for: "auto" -> "native" on a CPU jax backend, the
+    MJX "fast" preset elsewhere. Raises UnknownNameError for a name not in PHYSICS_CHOICES."""
+    if physics not in PHYSICS_CHOICES:
+        raise unknown_name("physics", physics, PHYSICS_CHOICES)
+    if physics != AUTO:
+        return physics
+    backend = backend or jax.default_backend()
+    return NATIVE if backend == "cpu" else ACCELERATOR_PHYSICS
 
 
 @struct.dataclass
@@ -51,11 +72,10 @@ class PhysicsState:
 
 
 def load_model(task: Task, physics: str) -> mujoco.MjModel:
-    """The task's MuJoCo model with the solver settings of a physics preset."""
-    if physics not in PHYSICS_PRESETS:
-        raise unknown_name("physics preset", physics, PHYSICS_PRESETS)
+    """The task's MuJoCo model with the solver settings of a physics preset (native: the XML's)."""
+    physics = resolve_physics(physics)
     model = mujoco.MjModel.from_xml_path(os.path.join(ASSETS, task.xml))
-    preset = PHYSICS_PRESETS[physics]
+    preset = PHYSICS_PRESETS.get(physics)
     if preset is not None:
         model.opt.iterations, model.opt.ls_iterations = preset
     return model
@@ -65,7 +85,8 @@ class MaMuJoCoEnv:
     """A MaMuJoCo task on MJX. Build with `envs.mamujoco.make(name, **overrides)`.
 
     Static attributes follow `envs.core.Env`; in addition `model` (MjModel), `mjx_model`,
-    `partition`, `agent_obsk`, `reward_mode`, `physics`, `dt`.
+    `partition`, `agent_obsk`, `reward_mode`, `physics` (resolved: "native" or an MJX preset,
+    never "auto"), `native` (the NativePhysics, or None on MJX), `dt`.
     """
 
     discrete = False
@@ -80,13 +101,16 @@ class MaMuJoCoEnv:
         if agent_obsk < 0:
             raise ValueError(f"agent_obsk must be >= 0, got {agent_obsk}")
         self.name, self.task, self.partition = name, task, partition
-        self.agent_obsk, self.reward_mode, self.physics = int(agent_obsk), reward, physics
+        self.agent_obsk, self.reward_mode = int(agent_obsk), reward
+        self.physics = resolve_physics(physics)
         self.episode_length = int(episode_length or task.episode_length)
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
         self.model = load_model(task, physics)
         self.mjx_model = mjx.put_model(self.model)
+        self.native = (NativePhysics(load_model(task, NATIVE), task.frame_skip, task.needs_kinematics)
+                       if self.physics == NATIVE else None)
         self.dt = float(self.model.opt.timestep * task.frame_skip)
         self._data0 = mjx.make_data(self.mjx_model).replace(time=jnp.zeros((), jnp.float32))
         self.qpos0 = jnp.asarray(self.model.qpos0, jnp.float32)
@@ -179,7 +203,12 @@ class MaMuJoCoEnv:
     def _start(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
         qpos, qvel = qpos.astype(jnp.float32), qvel.astype(jnp.float32)
         obs, gstate = self.observe_qpos_qvel(qpos, qvel)
-        phys = PhysicsState(qpos=qpos, qvel=qvel, warmstart=jnp.zeros_like(qvel), qpos_start=qpos)
+        if self.native is not None:
+            phys = NativePhysicsState(rows=self.native.rows_of(qpos, qvel), qpos=qpos, qvel=qvel,
+                                      qpos_start=qpos)
+        else:
+            phys = PhysicsState(qpos=qpos, qvel=qvel, warmstart=jnp.zeros_like(qvel),
+                                qpos_start=qpos)
         false = jnp.zeros((), bool)
         return EnvState(
             obs=obs, global_state=gstate, reward=jnp.zeros((), jnp.float32),
@@ -201,11 +230,22 @@ class MaMuJoCoEnv:
         """A new episode from the physical state (`qpos [nq]`, `qvel [nv]`)."""
         return self._start(key, jnp.asarray(qpos), jnp.asarray(qvel))
 
+    def advance(self, phys, ctrl: jax.Array):
+        """`frame_skip` physics steps of either backend: `-> (stepped internal state, data)`,
+        where `data` has the `mjx.Data` fields the tasks read (`qpos`, `qvel`, `xpos`)."""
+        if self.native is not None:
+            rows, d = self.native.step(phys.rows, ctrl)
+            return NativePhysicsState(rows=rows, qpos=d.qpos, qvel=d.qvel,
+                                      qpos_start=phys.qpos_start), d
+        d = self.physics_step(phys, ctrl)
+        return PhysicsState(qpos=d.qpos, qvel=d.qvel, warmstart=d.qacc_warmstart,
+                            qpos_start=phys.qpos_start), d
+
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """One env step for `actions [N, action_size]`, auto-resetting when the episode ends."""
         phys = state.internal
         ctrl = self.actions_to_ctrl(actions)
-        d = self.physics_step(phys, ctrl)
+        stepped, d = self.advance(phys, ctrl)
         dense, unhealthy = self.task.reward(phys.qpos, d, ctrl, self.dt)
         obs, gstate = self.observe(d)
 
@@ -231,8 +271,6 @@ class MaMuJoCoEnv:
 
         key, sub = jax.random.split(state.key)
         fresh = self.reset(sub)
-        stepped = PhysicsState(qpos=d.qpos, qvel=d.qvel, warmstart=d.qacc_warmstart,
-                               qpos_start=phys.qpos_start)
         internal = select_tree(done, fresh.internal, stepped)
         return EnvState(
             obs=jnp.where(done, fresh.obs, obs),

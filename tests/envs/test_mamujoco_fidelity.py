@@ -1,12 +1,18 @@
-"""Fidelity of the MJX MaMuJoCo envs against the real MaMuJoCo (gymnasium_robotics.mamujoco_v1).
+"""Fidelity of the MaMuJoCo envs against the real MaMuJoCo (gymnasium_robotics.mamujoco_v1).
 
-For every task: run the reference (MuJoCo C, float64) along a random trajectory, and from each
-of its states (qpos, qvel, solver warm start) take one step of our env with physics='faithful'
-and the same actions; compare every agent's observation (MaMuJoCo's order), the global state,
-the reward and the termination. Resets are compared too: observations for several k, and the
-reset noise's distribution. Needs the test extra (gymnasium, gymnasium-robotics).
+For every task: run the reference (MuJoCo C, float64) along a random trajectory (actions rounded
+to float32, the precision our actions have), then
+- MJX (physics='faithful'): from each of its states (qpos, qvel, solver warm start) take one step
+  with the same actions; compare every agent's observation (MaMuJoCo's order), the global state,
+  the reward and the termination;
+- native (physics='native', the same C engine): start from the reference's first state and run
+  free, with the same actions; the carried float64 state must equal the reference's bit for bit
+  at every step, and observations and rewards must agree to float32 round-off.
+Resets are compared too: observations for several k, and the reset noise's distribution. Needs
+the test extra (gymnasium, gymnasium-robotics).
 """
 import filecmp
+import functools
 import os
 import pathlib
 
@@ -28,6 +34,10 @@ RESET_SAMPLES = 400
 # worst case here: HalfCheetah obs max 2.3e-4 (velocities up to ~20), reward max 4e-6.
 OBS_MEDIAN, OBS_P99, OBS_MAX = 1e-5, 1e-4, 1e-3
 REWARD_MAX = 1e-4
+# native physics: observations are float32 copies of MuJoCo's float64 values (round-off 6e-8
+# relative), Reacher's sin/cos/fingertip are computed in float32; rewards are float32 sums.
+NATIVE_OBS_RTOL, NATIVE_OBS_ATOL = 1e-6, 1e-6
+NATIVE_REWARD_MAX = 1e-5
 # these programs run once on small batches: XLA's lowest optimisation level halves compile time
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 # HalfCheetah 6x1 shares 2x3's physics; its observations are checked on 2x3's stepped states
@@ -51,6 +61,7 @@ def stack_actions(ma, env, acts):
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def native_trajectory(name, steps=STEPS, seed=0):
     """States, actions and the reference's step outputs along a random trajectory."""
     ma = reference(name)
@@ -59,10 +70,12 @@ def native_trajectory(name, steps=STEPS, seed=0):
     rng = np.random.default_rng(seed)
     ma.reset(seed=seed)
     rec = {k: [] for k in ("qpos", "qvel", "warm", "act", "obs", "state", "reward", "term",
-                           "obs_6x1")}
+                           "end", "obs_6x1")}
     ma6 = reference("halfcheetah_6x1") if name == "halfcheetah_2x3" else None
     for t in range(steps):
-        acts = {a: rng.uniform(-1, 1, ma.action_space(a).shape) for a in ma.possible_agents}
+        # float32-representable actions: our envs take float32 actions
+        acts = {a: rng.uniform(-1, 1, ma.action_space(a).shape).astype(np.float32).astype(np.float64)
+                for a in ma.possible_agents}
         rec["qpos"].append(sa.data.qpos.copy())
         rec["qvel"].append(sa.data.qvel.copy())
         rec["warm"].append(sa.data.qacc_warmstart.copy())
@@ -72,6 +85,7 @@ def native_trajectory(name, steps=STEPS, seed=0):
         rec["state"].append(ma.state())
         rec["reward"].append(rew["agent_0"])
         rec["term"].append(term["agent_0"])
+        rec["end"].append(term["agent_0"] or trunc["agent_0"])
         if ma6 is not None:
             ma6.single_agent_env.unwrapped.set_state(sa.data.qpos, sa.data.qvel)
             obs6 = ma6._get_obs()
@@ -79,7 +93,8 @@ def native_trajectory(name, steps=STEPS, seed=0):
         if term["agent_0"] or trunc["agent_0"]:
             ma.reset(seed=seed + t + 1)
     ma.close()
-    return env, rec
+    ragged = ("obs", "obs_6x1")  # per-agent observations differ in size
+    return env, {k: v if k in ragged else np.array(v) for k, v in rec.items()}
 
 
 @pytest.fixture(scope="module", params=ONE_STEP_TASKS)
@@ -115,6 +130,50 @@ def test_one_step_matches_mamujoco(one_step):
     assert reward_err.max() < REWARD_MAX, (name, reward_err.max())
     np.testing.assert_array_equal(out.terminated, np.array(rec["term"]))
     assert not out.truncated.any() and not out.metrics["nan_reset"].any()
+
+
+@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
+def native_run(request):
+    """Our native env run free from the reference's first state under the reference's actions;
+    where the reference reset (a hopper fall), our state is set to the reference's new state."""
+    name = request.param
+    _, rec = native_trajectory(name)
+    env = mamujoco.make(name, physics="native")
+    ref_rows = env.native.rows_of_f64(rec["qpos"], rec["qvel"], rec["warm"])
+    restart = np.concatenate([[True], rec["end"][:-1]])
+    f32 = lambda k: jnp.asarray(rec[k], jnp.float32)  # noqa: E731
+
+    def run(rows, qpos, qvel, acts, restart):
+        def body(state, x):
+            rows_t, qpos_t, qvel_t, act_t, restart_t = x
+            start = env.reset_to(jax.random.PRNGKey(0), qpos_t, qvel_t)
+            start = start.replace(internal=start.internal.replace(rows=rows_t))
+            state = jax.tree_util.tree_map(lambda a, b: jnp.where(restart_t, a, b), start, state)
+            state = env.step(state, act_t)
+            return state, (state.final_obs, state.final_global_state, state.reward,
+                           state.terminated, state.internal.rows)
+        first = env.reset_to(jax.random.PRNGKey(0), qpos[0], qvel[0])
+        return jax.lax.scan(body, first, (rows, qpos, qvel, acts, restart))[1]
+
+    args = (jnp.asarray(ref_rows), f32("qpos"), f32("qvel"), f32("act"), jnp.asarray(restart))
+    out = jax.device_get(compile_once(run, *args)(*args))
+    return name, env, rec, ref_rows, restart, out
+
+
+def test_native_runs_free_on_mamujocos_trajectory(native_run):
+    name, env, rec, ref_rows, restart, (obs, gstate, reward, term, rows) = native_run
+    # the carried float64 state (qpos, qvel, warm start; not the clock) is the reference's,
+    # bit for bit, at every step that continues an episode
+    cont = ~restart[1:]
+    assert cont.sum() >= STEPS - 20
+    np.testing.assert_array_equal(rows[:-1][cont][:, 2:], ref_rows[1:][cont][:, 2:])
+    for i in range(env.num_agents):
+        ref = np.array([o[i] for o in rec["obs"]])
+        np.testing.assert_allclose(obs[:, i, : env.obs_sizes[i]], ref, rtol=NATIVE_OBS_RTOL,
+                                   atol=NATIVE_OBS_ATOL, err_msg=f"{name} agent {i}")
+    np.testing.assert_allclose(gstate, rec["state"], rtol=NATIVE_OBS_RTOL, atol=NATIVE_OBS_ATOL)
+    assert np.abs(reward - rec["reward"]).max() < NATIVE_REWARD_MAX, np.abs(reward - rec["reward"]).max()
+    np.testing.assert_array_equal(term, rec["term"])
 
 
 def test_only_hopper_terminates_and_its_falls_are_exercised(one_step):

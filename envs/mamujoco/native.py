@@ -1,0 +1,211 @@
+"""Native MuJoCo (the C engine `mamujoco_v1` runs) stepped from inside compiled JAX programs.
+
+`NativePhysics.step(rows, ctrl)` is a `jax.pure_callback` around `mujoco.batch.Batch`: every
+simulation of the call is loaded from its state row, stepped `frame_skip` times on a thread pool
+(every core), and saved back. The state stays functional: everything the next step needs is in
+`rows`, the float64 MuJoCo state carried bit-exactly as uint32 (two words per float64, so jax's
+default float32 mode is enough), and the host keeps nothing between calls.
+
+Under `vmap` (over envs, over seeds, or both) the callback sees every batched axis at once
+(`vmap_method="broadcast_all"`) and flattens them into one engine call.
+
+Row layout: MuJoCo's mjSTATE_INTEGRATION order up to the solver warm start, i.e.
+`[time, qpos (nq), qvel (nv), act (na), history, qacc_warmstart (nv)]`; the rest of the
+integration state (controls, applied forces, mocap, ...) is not carried: controls come from the
+actions and nothing in these tasks writes the others.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import sys
+import threading
+from typing import Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import batch as mj_batch
+
+_S = mujoco.mjtState
+# the carried prefix of a state row, in row order (mujoco.batch's row is mjSTATE_INTEGRATION)
+CARRIED = (_S.mjSTATE_TIME, _S.mjSTATE_QPOS, _S.mjSTATE_QVEL, _S.mjSTATE_ACT, _S.mjSTATE_HISTORY,
+           _S.mjSTATE_WARMSTART)
+
+
+@struct.dataclass
+class NativePhysicsState:
+    """What a native env carries between steps (shapes for one env).
+
+    Attributes:
+      rows: `[2 * row_size]` uint32, the float64 state row's bits (see the module docstring).
+      qpos: `[nq]` float32 copy of the row's qpos (observations, rewards, renderers).
+      qvel: `[nv]` float32 copy of the row's qvel.
+      qpos_start: `[nq]` qpos at the start of the episode (for the displacement feature).
+    """
+
+    rows: jax.Array
+    qpos: jax.Array
+    qvel: jax.Array
+    qpos_start: jax.Array
+
+
+@struct.dataclass
+class NativeData:
+    """The fields of `mjx.Data` the tasks read, after a native step (float32).
+
+    `xpos` `[nbody, 3]` describes the state before the last substep, as `mj_step` leaves it (and
+    as Gymnasium reads it); zeros unless the task needs body positions.
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    xpos: jax.Array
+
+
+def f64_bits(x: jax.Array) -> jax.Array:
+    """`[...]` float32 -> `[..., 2]` uint32: the little-endian words of `float64(x)`, exactly.
+
+    Works without jax's x64 mode: float32 -> float64 only widens the exponent and appends zero
+    mantissa bits. Subnormal float32 inputs (|x| < 1.2e-38) become signed zeros.
+    """
+    u = jax.lax.bitcast_convert_type(x.astype(jnp.float32), jnp.uint32)
+    sign = u & jnp.uint32(0x80000000)
+    exp = (u >> 23) & jnp.uint32(0xFF)
+    mant = u & jnp.uint32(0x7FFFFF)
+    exp64 = jnp.where(exp == 0xFF, jnp.uint32(0x7FF), exp + jnp.uint32(1023 - 127))
+    hi = sign | (exp64 << 20) | (mant >> 3)
+    lo = (mant & jnp.uint32(7)) << 29
+    zero = exp == 0
+    hi = jnp.where(zero, sign, hi)
+    lo = jnp.where(zero, jnp.uint32(0), lo)
+    return jnp.stack([lo, hi], axis=-1)
+
+
+def available_threads() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+class NativePhysics:
+    """One task's MuJoCo model behind a pure JAX step (see the module docstring).
+
+    Args:
+      model: the task's MjModel with the XML's own solver settings; copied, and MuJoCo's
+        automatic reset on numerical blow-ups is switched off so that a blow-up shows as NaN
+        (the env then ends the episode, as it does on MJX).
+      frame_skip: physics steps per env step.
+      needs_xpos: return body positions (Reacher's fingertip).
+      nthread: engine threads; default every core this process may use.
+    """
+
+    def __init__(self, model: mujoco.MjModel, frame_skip: int, needs_xpos: bool,
+                 nthread: int | None = None):
+        if sys.byteorder != "little":
+            raise RuntimeError("physics='native' carries float64 bits as little-endian words")
+        self.model = _copy_model(model)
+        self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        self.frame_skip, self.needs_xpos = int(frame_skip), bool(needs_xpos)
+        self.nthread = int(nthread or available_threads())
+        probe = mj_batch.Batch(self.model, 1, nthread=1)
+        offsets = {int(c): probe._component(c) for c in CARRIED}
+        spans = [offsets[int(c)] for c in CARRIED]
+        if any(start != sum(n for _, n in spans[:i]) for i, (start, _) in enumerate(spans)):
+            raise RuntimeError(f"unexpected MuJoCo state-row layout {spans}")
+        self.row_size = sum(n for _, n in spans)           # float64 entries carried
+        self.qpos_slice = slice(*_span(offsets[int(_S.mjSTATE_QPOS)]))
+        self.qvel_slice = slice(*_span(offsets[int(_S.mjSTATE_QVEL)]))
+        self.warm_slice = slice(*_span(offsets[int(_S.mjSTATE_WARMSTART)]))
+        self.ctrl_slice = slice(*_span(probe._component(_S.mjSTATE_CTRL)))
+        if mujoco.mj_stateSize(self.model, int(_S.mjSTATE_PLUGIN)):
+            raise NotImplementedError("physics='native' does not carry engine-plugin state")
+        self.nq, self.nv, self.nu, self.nbody = (self.model.nq, self.model.nv, self.model.nu,
+                                                 self.model.nbody)
+        self._batches: Dict[int, Tuple[mj_batch.Batch, threading.Lock]] = {}
+        self._cache_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ rows
+    def rows_of(self, qpos: jax.Array, qvel: jax.Array,
+                warmstart: jax.Array | None = None) -> jax.Array:
+        """`[2 * row_size]` uint32 row of a state at time 0 (traceable; float32 inputs).
+
+        The float32 values are widened to float64 exactly.
+        """
+        flat = jnp.zeros((self.row_size,), jnp.float32)
+        flat = flat.at[self.qpos_slice].set(qpos.astype(jnp.float32))
+        flat = flat.at[self.qvel_slice].set(qvel.astype(jnp.float32))
+        if warmstart is not None:
+            flat = flat.at[self.warm_slice].set(warmstart.astype(jnp.float32))
+        return f64_bits(flat).reshape(-1)
+
+    def rows_of_f64(self, qpos: np.ndarray, qvel: np.ndarray,
+                    warmstart: np.ndarray | None = None, time: np.ndarray | None = None) -> np.ndarray:
+        """Host side, exact: `[..., 2 * row_size]` uint32 rows of float64 states `[..., nq]`,
+        `[..., nv]` (e.g. a reference simulator's), to place in `NativePhysicsState.rows`."""
+        qpos = np.asarray(qpos, np.float64)
+        lead = qpos.shape[:-1]
+        flat = np.zeros(lead + (self.row_size,), np.float64)
+        flat[..., self.qpos_slice] = qpos
+        flat[..., self.qvel_slice] = np.asarray(qvel, np.float64)
+        if warmstart is not None:
+            flat[..., self.warm_slice] = np.asarray(warmstart, np.float64)
+        if time is not None:
+            flat[..., 0] = time
+        return np.ascontiguousarray(flat).view(np.uint32)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, rows: jax.Array, ctrl: jax.Array) -> Tuple[jax.Array, NativeData]:
+        """`frame_skip` MuJoCo steps of one env (vmap for many): `rows [2 * row_size]` uint32,
+        `ctrl [nu]` float32 -> `(rows, NativeData)`."""
+        lead = rows.shape[:-1]
+        out = (jax.ShapeDtypeStruct(rows.shape, jnp.uint32),
+               jax.ShapeDtypeStruct(lead + (self.nq,), jnp.float32),
+               jax.ShapeDtypeStruct(lead + (self.nv,), jnp.float32),
+               jax.ShapeDtypeStruct(lead + ((self.nbody, 3) if self.needs_xpos else (0, 3)),
+                                    jnp.float32))
+        new_rows, qpos, qvel, xpos = jax.pure_callback(
+            self._host_step, out, rows, ctrl.astype(jnp.float32), vmap_method="broadcast_all")
+        if not self.needs_xpos:
+            xpos = jnp.zeros(lead + (self.nbody, 3), jnp.float32)
+        return new_rows, NativeData(qpos=qpos, qvel=qvel, xpos=xpos)
+
+    def _batch(self, nsim: int) -> Tuple[mj_batch.Batch, threading.Lock]:
+        with self._cache_lock:
+            if nsim not in self._batches:
+                b = mj_batch.Batch(self.model, nsim, nthread=min(self.nthread, nsim))
+                b.reset()
+                if self.needs_xpos:
+                    b.bind("xpos")  # registered once: copied out after every call
+                self._batches[nsim] = (b, threading.Lock())
+            return self._batches[nsim]
+
+    def _host_step(self, rows: np.ndarray, ctrl: np.ndarray):
+        lead = rows.shape[:-1]
+        n = int(np.prod(lead, dtype=np.int64))
+        state = np.ascontiguousarray(rows).reshape(n, -1).view(np.float64)
+        b, lock = self._batch(n)
+        with lock:
+            b.state[:, :self.row_size] = state
+            b.state[:, self.ctrl_slice] = np.asarray(ctrl, np.float64).reshape(n, self.nu)
+            b.step(nstep=self.frame_skip)
+            new = b.state[:, :self.row_size].copy()
+            xpos = (b.bind("xpos").astype(np.float32) if self.needs_xpos
+                    else np.zeros((n, 0, 3), np.float32))
+        qpos = new[:, self.qpos_slice].astype(np.float32)
+        qvel = new[:, self.qvel_slice].astype(np.float32)
+        return (new.view(np.uint32).reshape(rows.shape), qpos.reshape(lead + (self.nq,)),
+                qvel.reshape(lead + (self.nv,)), xpos.reshape(lead + xpos.shape[1:]))
+
+
+def _span(component: Tuple[int, int]) -> Tuple[int, int]:
+    start, size = component
+    return start, start + size
+
+
+def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
+    return copy.deepcopy(model)
