@@ -1,4 +1,4 @@
-"""Env throughput and physics-preset drift of the MJX MaMuJoCo envs, against peers in one run.
+"""Env throughput and physics-preset drift of the MaMuJoCo envs, against peers in one run.
 
     make bench-envs                                   # speed table, every task
     make bench-envs TASKS=halfcheetah_2x3 BATCH=256,2048 STEPS=20
@@ -7,12 +7,14 @@
     make bench-envs MODE=options TASKS=halfcheetah_2x3 BATCH=1024   # solver / model options
 
 MODE=speed prints env steps/s (one env step = frame_skip physics steps) for
-  native   MuJoCo C `mujoco.rollout` on THREADS (default 2) threads, same model and preset
-  raw      `jit(scan(vmap(frame_skip x mjx.step)))` at the default preset, random controls
-  env      the project's env (`env.step`: obs, rewards, auto-reset, sparse bookkeeping) at the
-           default preset, and at physics='faithful'
-and the ratios env/native and env/raw (the wrapper's cost). Best of REPEATS timed calls after a
-compile call.
+  rollout  plain MuJoCo C `mujoco.rollout` on THREADS threads (default: every core), the XML's
+           solver, open-loop random controls: the CPU's limit, the peer
+  native   the project's env with physics='native' (the default on CPU): the same engine called
+           from inside `jit(scan(vmap(env.step)))`, with obs, rewards, auto-reset, bookkeeping
+  mjx      the project's env with physics='fast' (MJX, the default on GPU/TPU)
+  raw mjx  `jit(scan(vmap(frame_skip x mjx.step)))` at the 'fast' preset, random controls
+and the ratios native/rollout (goal >= 0.8 at 2048 envs) and native/mjx. Best of REPEATS timed
+calls after a compile call.
 
 MODE=drift compares each physics preset with native MuJoCo (float64, the XML's solver) and with
 the faithful preset: one-step reward error from the states of a native random trajectory, and
@@ -39,17 +41,18 @@ import numpy as np
 from mujoco import mjx, rollout
 
 from envs import mamujoco
-from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS, load_model
+from envs.mamujoco.env import ACCELERATOR_PHYSICS, PHYSICS_PRESETS, load_model
+from envs.mamujoco.native import available_threads
 from envs.mamujoco.tasks import hopper_healthy
 from timing import best_time
 
 DEFAULTS = {
     "MODE": "speed",
     "TASKS": ",".join(mamujoco.NAMES),
-    "BATCH": "128,1024",
+    "BATCH": "256,2048",
     "STEPS": "10",
     "REPEATS": "2",
-    "THREADS": "2",
+    "THREADS": str(available_threads()),
     "QUICK": "0",
     "DRIFT_TASKS": "halfcheetah_2x3,hopper_3x1,swimmer_2x1,reacher_2x1",
     "DRIFT_STATES": "200",
@@ -137,26 +140,27 @@ def env_fn(env, batch, steps):
 def speed(args):
     batches = [int(b) for b in args["BATCH"].split(",")]
     steps, repeats, threads = int(args["STEPS"]), int(args["REPEATS"]), int(args["THREADS"])
-    print(f"default preset: {DEFAULT_PHYSICS} {PHYSICS_PRESETS[DEFAULT_PHYSICS]}; "
-          f"{steps} env steps per timed call, best of {repeats}; env steps/s")
-    head = (f"{'task':16} {'batch':>6} {'native':>9} {'raw mjx':>9} {'env':>9} {'faithful':>9}"
-            f" {'env/native':>10} {'env/raw':>8} {'compile s':>9}")
+    print(f"rollout and native on {threads} threads; mjx = preset {ACCELERATOR_PHYSICS} "
+          f"{PHYSICS_PRESETS[ACCELERATOR_PHYSICS]}; {steps} env steps per timed call, best of "
+          f"{repeats}; env steps/s")
+    head = (f"{'task':16} {'batch':>6} {'rollout':>9} {'native':>9} {'mjx':>9} {'raw mjx':>9}"
+            f" {'native/rollout':>14} {'native/mjx':>10}")
     print(head)
     print("-" * len(head))
     for name in args["TASKS"].split(","):
-        env = mamujoco.make(name)
-        faithful = mamujoco.make(name, physics="faithful")
-        fs = env.task.frame_skip
+        native = mamujoco.make(name, physics="native")
+        mjx_env = mamujoco.make(name, physics=ACCELERATOR_PHYSICS)
+        fs = native.task.frame_skip
         for batch in batches:
             key = jax.random.PRNGKey(0)
-            native = native_steps_per_s(env.model, fs, batch, steps, threads, repeats)
-            c_raw, t_raw = best_time(lambda f=raw_mjx_fn(env.model, fs, batch, steps): f(key),
-                                     repeats)
-            c_env, t_env = best_time(lambda f=env_fn(env, batch, steps): f(key), repeats)
-            c_fai, t_fai = best_time(lambda f=env_fn(faithful, batch, steps): f(key), repeats)
-            raw, ours, fai = (batch * steps / t for t in (t_raw, t_env, t_fai))
-            print(f"{name:16} {batch:>6} {native:>9.0f} {raw:>9.0f} {ours:>9.0f} {fai:>9.0f}"
-                  f" {ours / native:>10.3f} {ours / raw:>8.3f} {c_env:>9.1f}", flush=True)
+            peer = native_steps_per_s(native.model, fs, batch, steps, threads, repeats)
+            _, t_nat = best_time(lambda f=env_fn(native, batch, steps): f(key), repeats)
+            _, t_mjx = best_time(lambda f=env_fn(mjx_env, batch, steps): f(key), repeats)
+            _, t_raw = best_time(lambda f=raw_mjx_fn(mjx_env.model, fs, batch, steps): f(key),
+                                 repeats)
+            ours, mjx_rate, raw = (batch * steps / t for t in (t_nat, t_mjx, t_raw))
+            print(f"{name:16} {batch:>6} {peer:>9.0f} {ours:>9.0f} {mjx_rate:>9.0f} {raw:>9.0f}"
+                  f" {ours / peer:>14.3f} {ours / mjx_rate:>10.2f}", flush=True)
 
 
 # ------------------------------------------------------------------ drift
@@ -335,7 +339,7 @@ def options(args):
     steps, repeats, threads = int(args["STEPS"]), int(args["REPEATS"]), int(args["THREADS"])
     n_states = int(args["OPTION_STATES"])
     print(f"raw MJX at {batch} envs under each option vs native MuJoCo at the default preset "
-          f"({DEFAULT_PHYSICS} {PHYSICS_PRESETS[DEFAULT_PHYSICS]}); error: one-step forward velocity "
+          f"({ACCELERATOR_PHYSICS} {PHYSICS_PRESETS[ACCELERATOR_PHYSICS]}); error: one-step forward velocity "
           f"vs the default preset from {n_states} random states")
     head = f"{'task':16} {'option':22} {'env steps/s':>11} {'/native':>8} {'/default':>9} {'max err':>9}"
     print(head)
@@ -350,7 +354,7 @@ def options(args):
         ctrl = rng.uniform(-1, 1, (n_states, env.model.nu))
         reference, base = None, None
         for label, (edit, unroll) in _options().items():
-            model = load_model(env.task, DEFAULT_PHYSICS)
+            model = load_model(env.task, ACCELERATOR_PHYSICS)
             edit(model)
             fn = raw_mjx_fn(model, fs, batch, steps, unroll=bool(unroll == 0))
             _, sec = best_time(lambda f=fn: f(jax.random.PRNGKey(0)), repeats)

@@ -12,8 +12,12 @@ and prints env steps/s of each, the ratio env-only / training (goal: <= 2), and 
 memory of `jax.jit(jax.vmap(chunk))` for MEM_SEEDS seeds (default 5): arguments + outputs + XLA
 temporaries from `compiled.memory_analysis()`, plus this process's peak RSS.
 With BREAKDOWN=1 (default) a SparseMAPPO iteration is timed too, splitting the time into env,
-policy rollout, PPO and reward model. Extra keys (besides Config keys): ITERS (timed iterations,
-default 2), MEM_SEEDS (default 5), BREAKDOWN (0 or 1).
+policy rollout, PPO and reward model, and the PPO update's achieved GFLOP/s (its matmul FLOPs,
+counted from the networks' kernels) is printed beside a matmul peak measured in this process at
+the PPO's own shapes. With COMPARE=fast (default, MaMuJoCo tasks) the same training loop is also
+timed with ENV_PHYSICS=fast (MJX), so the default physics' gain is a ratio from one run.
+Extra keys (besides Config keys): ITERS (timed iterations, default 2), MEM_SEEDS (default 5),
+BREAKDOWN (0 or 1), COMPARE (an ENV_PHYSICS value, or none).
 """
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
 
-BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1}
+BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast"}
 GIB = 2.0 ** 30
 
 
@@ -40,7 +44,8 @@ def _split_args(argv):
     for arg in argv:
         key = arg.split("=", 1)[0].lower()
         if key in extra:
-            extra[key] = int(arg.split("=", 1)[1])
+            value = arg.split("=", 1)[1]
+            extra[key] = value if isinstance(BENCH_KEYS[key], str) else int(value)
         else:
             rest.append(arg)
     return extra, rest
@@ -85,28 +90,31 @@ def main(argv):
     t_env, _ = _timed(jax.jit(env_only), state.rollout.env_state, key, repeats=extra["iters"])
     rollout = jax.jit(trainer.rollout)
     t_roll, _ = _timed(rollout, state.params.actor, state.rollout, key, repeats=extra["iters"])
-    iterate = jax.jit(trainer.iteration)
-    t0 = time.perf_counter()
-    state, _ = iterate(state)
-    jax.block_until_ready(state)
-    compile_s = time.perf_counter() - t0
-    start = time.perf_counter()
-    for _ in range(extra["iters"]):
-        state, metrics = iterate(state)
-    jax.block_until_ready(state)
-    t_train = (time.perf_counter() - start) / extra["iters"]
+    t_train, compile_s = _time_iterations(trainer, key, extra["iters"])
     sps = lambda t: steps / t  # noqa: E731
-    print(f"env only : {sps(t_env):10.0f} env steps/s")
+    physics = getattr(env, "physics", None)
+    print(f"env only : {sps(t_env):10.0f} env steps/s" + (f" (physics {physics})" if physics else ""))
     print(f"rollout  : {sps(t_roll):10.0f} env steps/s (policy + tape)")
     print(f"training : {sps(t_train):10.0f} env steps/s (rollout + reward model + PPO; first call incl. compile {compile_s:.0f} s)")
-    print(f"ratio env-only / training = {t_train / t_env:.2f}x (goal <= 2x); rollout / env-only = {t_roll / t_env:.2f}x")
-    if extra["breakdown"] and trainer.source.uses_preferences:
-        plain = Trainer(cfg.replace(algo="sparse_mappo"))
-        iterate_plain = jax.jit(plain.iteration)
-        t_plain, _ = _timed(iterate_plain, jax.jit(plain.init)(key), repeats=extra["iters"])
+    print(f"ratio env-only / training = {t_train / t_env:.2f}x; rollout / env-only = {t_roll / t_env:.2f}x")
+    if physics and extra["compare"] != "none" and extra["compare"] != physics:
+        other = Trainer(cfg.replace(env_options=tuple(sorted({**cfg.env_kwargs, "physics": extra["compare"]}.items()))))
+        t_other, _ = _time_iterations(other, key, extra["iters"])
+        print(f"training with ENV_PHYSICS={extra['compare']}: {sps(t_other):10.0f} env steps/s; "
+              f"default physics ({physics}) / {extra['compare']} = {t_other / t_train:.2f}x (goal >= 2x)")
+        del other
+    if extra["breakdown"]:
+        plain = trainer if not trainer.source.uses_preferences else Trainer(cfg.replace(algo="sparse_mappo"))
+        t_plain, _ = _timed(jax.jit(plain.iteration), jax.jit(plain.init)(key), repeats=extra["iters"])
+        t_ppo = t_plain - t_roll
         print(f"breakdown per iteration: env {t_env:.2f} s, rollout {t_roll:.2f} s, "
-              f"PPO (sparse_mappo iteration - rollout) {t_plain - t_roll:.2f} s, "
+              f"PPO + advantages (sparse_mappo iteration - rollout) {t_ppo:.2f} s, "
               f"reward model + implicit rewards ({cfg.algo} - sparse_mappo) {t_train - t_plain:.2f} s")
+        flops = ppo_flops(trainer, state)
+        peak = matmul_peak(cfg.minibatch_size, cfg.hidden)
+        print(f"PPO update: {flops / 1e9:.1f} GFLOP of matmuls per iteration, {flops / t_ppo / 1e9:.0f} "
+              f"GFLOP/s achieved; f32 matmul peak here at [{cfg.minibatch_size}x{cfg.hidden}]x"
+              f"[{cfg.hidden}x{cfg.hidden}]: {peak / 1e9:.0f} GFLOP/s ({flops / t_ppo / peak:.2f} of peak)")
 
     seeds = extra["mem_seeds"]
     keys = jax.random.split(key, seeds)
@@ -119,6 +127,50 @@ def main(argv):
               f"outputs {mem.output_size_in_bytes / GIB:.2f} GiB, temporaries {mem.temp_size_in_bytes / GIB:.2f} GiB, "
               f"total {total / GIB:.2f} GiB (goal: fits 8 GiB)")
     print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB")
+
+
+def _time_iterations(trainer, key, iters):
+    """`-> (seconds per iteration, first call incl. compile)` of `trainer.iteration`, jitted."""
+    iterate = jax.jit(trainer.iteration)
+    state = jax.jit(trainer.init)(key)
+    t0 = time.perf_counter()
+    state, _ = iterate(state)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    start = time.perf_counter()
+    for _ in range(iters):
+        state, _ = iterate(state)
+    jax.block_until_ready(state)
+    return (time.perf_counter() - start) / iters, compile_s
+
+
+def _kernel_flops(params, inputs_per_sample):
+    """Forward matmul FLOPs per sample: 2 * in * out for every 2-D kernel in `params`."""
+    leaves = [x for x in jax.tree_util.tree_leaves(params) if getattr(x, "ndim", 0) == 2]
+    return inputs_per_sample * sum(2 * int(k.shape[0]) * int(k.shape[1]) for k in leaves)
+
+
+def ppo_flops(trainer, state):
+    """Matmul FLOPs of one PPO update: epochs x batch x (forward + 2x backward) of the actor on
+    every agent and the critic on the global state (bias adds, activations, Adam not counted)."""
+    cfg, env = trainer.config, trainer.env
+    per_sample = (_kernel_flops(state.params.actor, env.num_agents)
+                  + _kernel_flops(state.params.critic, 1))
+    return 3 * cfg.epochs * cfg.batch_size * per_sample
+
+
+def matmul_peak(rows, width, repeats=3):
+    """f32 FLOP/s of a dependent chain of [rows x width] @ [width x width] matmuls (jitted)."""
+    a = jnp.ones((rows, width), jnp.float32) * 0.01
+    w = jnp.eye(width, dtype=jnp.float32)
+    chain = 64
+
+    @jax.jit
+    def run(a, w):
+        return jax.lax.fori_loop(0, chain, lambda i, x: x @ w, a)
+
+    best, _ = min((_timed(run, a, w) for _ in range(repeats)), key=lambda r: r[0])
+    return chain * 2 * rows * width * width / best
 
 
 if __name__ == "__main__":

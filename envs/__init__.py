@@ -14,7 +14,7 @@ from typing import Dict, List, Tuple
 
 from envs.core import EnvState, UnknownNameError, unknown_name
 
-__all__ = ["EnvState", "UnknownNameError", "make", "names", "family_of"]
+__all__ = ["EnvState", "UnknownNameError", "make", "names", "family_of", "check_options"]
 
 # family module -> the names it serves (kept here so `names()` needs no heavy import).
 _FAMILIES: Dict[str, Tuple[str, ...]] = {
@@ -63,3 +63,12 @@ def make(name: str, **overrides):
     canonical = resolve(name)
     module = importlib.import_module(family_of(canonical))
     return module.make(canonical, **overrides)
+
+
+def check_options(name: str, **overrides) -> None:
+    """Check `overrides` for `name` before anything is built, where the family can (each family
+    module may define `check_options(name, **overrides)`); raises TypeError or ValueError."""
+    canonical = resolve(name)
+    check = getattr(importlib.import_module(family_of(canonical)), "check_options", None)
+    if check is not None:
+        check(canonical, **overrides)

@@ -167,6 +167,11 @@ class Config:
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
         need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
+        try:
+            envs.check_options(self.env, **self.env_kwargs)
+        except (TypeError, ValueError) as err:
+            keys = " ".join(f"ENV_{k.upper()}={v}" for k, v in self.env_options)
+            raise ConfigError(f"{keys} cannot be used with ENV={self.env}: {err}.") from None
         for size_key in ("buffer_episodes", "tape_len"):
             value = getattr(self, size_key)
             need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")

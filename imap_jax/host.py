@@ -113,6 +113,15 @@ class GuardedRunner(Runner):
 
 # -- run directories -----------------------------------------------------------------------------
 
+ENV_PHYSICS_KEY = "env_physics"  # config.json: the physics backend the run used (MaMuJoCo)
+
+
+def run_record(config: Config, env) -> Dict[str, Any]:
+    """config.json's contents: the Config, and what its defaults resolved to on this machine
+    (`env_physics`: "native" or the MJX preset that `physics="auto"` picked)."""
+    return {**config.to_dict(), ENV_PHYSICS_KEY: getattr(env, "physics", None)}
+
+
 def config_of(run_dir: Path) -> Config:
     """The Config a run directory was started with (from its config.json)."""
     path = Path(run_dir) / CONFIG_FILE
@@ -120,7 +129,10 @@ def config_of(run_dir: Path) -> Config:
         raise ResumeError(f"{run_dir} has no {CONFIG_FILE}; is it a run directory?")
     saved = json.loads(path.read_text())
     init_fields = {f for f, v in Config.__dataclass_fields__.items() if v.init}
-    saved["env_options"] = tuple(sorted(saved.get("env_options", {}).items()))
+    options = dict(saved.get("env_options", {}))
+    if saved.get(ENV_PHYSICS_KEY) and "physics" not in options:
+        options["physics"] = saved[ENV_PHYSICS_KEY]  # a resumed run keeps the engine it began on
+    saved["env_options"] = tuple(sorted(options.items()))
     return Config(**{k: v for k, v in saved.items() if k in init_fields})
 
 
@@ -243,7 +255,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
         time_offset = rows[-1]["time_s"] if rows else 0.0
     else:
         rows = []
-        write_json_atomic(run_dir / CONFIG_FILE, config.to_dict())
+        write_json_atomic(run_dir / CONFIG_FILE, run_record(config, runner.trainer.env))
         metrics_path.write_text("")
     curve = [(r["env_steps"], r[RETURN_KEY]) for r in rows if r.get(RETURN_KEY) is not None]
     steps_per_iter = config.batch_size

@@ -111,6 +111,8 @@ def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, config):
 # policy losses by name: `loss(log_prob [B, N], entropy [B, N], batch, config) -> (loss, metrics)`.
 # "awbc" (Online-IPL, `imap_jax/awbc.py`) is advantage-weighted BC on `batch.q_minus_v`.
 POLICY_LOSSES: Dict[str, Callable] = {"ppo": ppo_actor_loss, "awbc": awbc_actor_loss}
+# the policy losses that read `batch.q_minus_v` (the trainer computes it only for these)
+READS_Q_MINUS_V = frozenset({"awbc"})
 
 
 def value_loss(value, value_old, target, clip: float):

@@ -162,7 +162,7 @@ class Trainer:
         batch = ppo.PPOBatch(
             obs=traj.obs, avail=traj.avail, action=traj.action, log_prob=traj.log_prob,
             advantage=adv_agents, global_state=traj.global_state, value_old=raw_value,
-            target=target, q_minus_v=rewards.q_minus_v,
+            target=target, q_minus_v=self._q_minus_v(rewards),
         )
         if self.policy.recurrent:  # time-major [T, E] sequences, replayed from the start carry
             batch = batch._replace(first=traj.first, carry0=state.rollout.start_carry)
@@ -183,6 +183,13 @@ class Trainer:
         new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
                                state.rollout, key, state.iteration + 1)
         return new_state, metrics
+
+    def _q_minus_v(self, rewards) -> jax.Array:
+        """`[T, E]` Q_tot - V_tot for the policy losses that read it (Online-IPL's AWBC); zeros
+        otherwise, so that XLA drops the V_tot pass over the rollout that nothing else needs."""
+        if self.variant.policy_loss in ppo.READS_Q_MINUS_V:
+            return rewards.q_minus_v
+        return jnp.zeros_like(rewards.global_reward)
 
     def _episode_metrics(self, traj: Transition) -> Dict[str, jax.Array]:
         done = traj.done.astype(jnp.float32)

@@ -6,7 +6,8 @@
     state = env.step(state, jnp.zeros((env.num_agents, env.action_size)))
 
 Names are `<robot>_<partition>`; overrides: `agent_obsk` (default 1), `reward` ('dense' or
-'sparse'), `physics` (a key of `PHYSICS_PRESETS`, default `DEFAULT_PHYSICS`), `episode_length`.
+'sparse'), `physics` ('auto' (default: native MuJoCo on CPU, MJX 'fast' on GPU/TPU), 'native',
+or an MJX preset of `PHYSICS_PRESETS`), `episode_length`.
 See docs/envs.md.
 """
 from __future__ import annotations
@@ -14,7 +15,8 @@ from __future__ import annotations
 from typing import Dict, Tuple
 
 from envs.core import unknown_name
-from envs.mamujoco.env import DEFAULT_PHYSICS, PHYSICS_PRESETS, MaMuJoCoEnv
+from envs.mamujoco.env import (DEFAULT_PHYSICS, PHYSICS_CHOICES, PHYSICS_PRESETS, REWARD_MODES,
+                               MaMuJoCoEnv, resolve_physics)
 from envs.mamujoco.tasks import TASKS
 
 NAMES: Tuple[str, ...] = tuple(
@@ -28,7 +30,23 @@ ALIASES: Dict[str, str] = {
 }
 OVERRIDES = ("agent_obsk", "reward", "physics", "episode_length")
 
-__all__ = ["NAMES", "ALIASES", "PHYSICS_PRESETS", "DEFAULT_PHYSICS", "MaMuJoCoEnv", "make"]
+__all__ = ["NAMES", "ALIASES", "PHYSICS_CHOICES", "PHYSICS_PRESETS", "DEFAULT_PHYSICS",
+           "MaMuJoCoEnv", "check_options", "make"]
+
+
+def check_options(name: str, **overrides) -> None:
+    """Check override names and the cheap-to-check values without building anything.
+
+    Raises TypeError for an unknown override, `envs.core.UnknownNameError` for an unknown
+    physics backend or reward mode.
+    """
+    unknown = set(overrides) - set(OVERRIDES)
+    if unknown:
+        raise TypeError(f"unknown override(s) {sorted(unknown)}; valid: {', '.join(OVERRIDES)}")
+    if "physics" in overrides:
+        resolve_physics(overrides["physics"])
+    if "reward" in overrides and overrides["reward"] not in REWARD_MODES:
+        raise unknown_name("reward mode", overrides["reward"], REWARD_MODES)
 
 
 def make(name: str, **overrides) -> MaMuJoCoEnv:
@@ -37,9 +55,7 @@ def make(name: str, **overrides) -> MaMuJoCoEnv:
     robot, _, partition = name.rpartition("_")
     if robot not in TASKS:
         raise unknown_name("MaMuJoCo task", name, NAMES + tuple(ALIASES))
-    unknown = set(overrides) - set(OVERRIDES)
-    if unknown:
-        raise TypeError(f"unknown override(s) {sorted(unknown)}; valid: {', '.join(OVERRIDES)}")
+    check_options(name, **overrides)
     if partition not in TASKS[robot].graph.partitions:
         raise unknown_name(f"{robot} partition", partition, TASKS[robot].graph.partitions)
     return MaMuJoCoEnv(name, TASKS[robot], partition, **overrides)

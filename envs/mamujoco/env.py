@@ -49,7 +49,7 @@ def resolve_physics(physics: str, backend: str | None = None) -> str:
     """The backend or preset `physics` stands for: "auto" -> "native" on a CPU jax backend, the
     MJX "fast" preset elsewhere. Raises UnknownNameError for a name not in PHYSICS_CHOICES."""
     if physics not in PHYSICS_CHOICES:
-        raise unknown_name("physics", physics, PHYSICS_CHOICES)
+        raise unknown_name("physics backend", physics, PHYSICS_CHOICES)
     if physics != AUTO:
         return physics
     backend = backend or jax.default_backend()

@@ -240,3 +240,42 @@ def test_unknown_options_fail():
 def test_aliases_and_registry():
     assert envs.make("halfcheetah").name == "halfcheetah_2x3"
     assert set(mamujoco.NAMES) == set(n for n in envs.names() if envs.family_of(n) == "envs.mamujoco")
+
+
+def test_physics_auto_is_native_on_cpu_and_mjx_elsewhere():
+    from envs.mamujoco.env import resolve_physics
+    assert resolve_physics("auto", "cpu") == "native"
+    assert resolve_physics("auto", "gpu") == resolve_physics("auto", "tpu") == "fast"
+    assert resolve_physics("faithful", "gpu") == "faithful"
+    env = mamujoco.make("swimmer_2x1")
+    assert env.physics == resolve_physics("auto") and (env.native is not None) == (env.physics == "native")
+    with pytest.raises(UnknownNameError, match="native"):
+        resolve_physics("warp")
+
+
+def test_f64_bits_widen_float32_exactly():
+    from envs.mamujoco.native import f64_bits
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.standard_normal(200) * 10.0 ** rng.integers(-30, 30, 200),
+                        [0.0, -0.0, 1.0, -2.5, np.inf, -np.inf, 3.4e38, 1.2e-38]]).astype(np.float32)
+    got = np.asarray(jax.jit(f64_bits)(x)).reshape(-1).view(np.float64)
+    np.testing.assert_array_equal(got.view(np.uint64), x.astype(np.float64).view(np.uint64))
+    assert np.isnan(np.asarray(f64_bits(jnp.float32(np.nan))).view(np.float64)).all()
+
+
+def test_native_steps_agree_under_any_vmap_nesting():
+    """The callback flattens every batched axis into one engine call: seeds x envs nested
+    vmap, a flat vmap and one env at a time give the same bits."""
+    env = mamujoco.make("hopper_3x1", physics="native")
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    acts = jax.random.uniform(jax.random.PRNGKey(4), (6, env.num_agents, env.action_size),
+                              minval=-1, maxval=1)
+    step2 = jax.jit(lambda k, a: env.step(env.reset(k), a))
+    flat = jax.device_get(jax.jit(jax.vmap(step2))(keys, acts))
+    nested = jax.device_get(jax.jit(jax.vmap(jax.vmap(step2)))(keys.reshape(2, 3, -1),
+                                                               acts.reshape(2, 3, *acts.shape[1:])))
+    single = jax.device_get(step2(keys[4], acts[4]))
+    np.testing.assert_array_equal(nested.internal.rows.reshape(flat.internal.rows.shape), flat.internal.rows)
+    np.testing.assert_array_equal(nested.obs.reshape(flat.obs.shape), flat.obs)
+    np.testing.assert_array_equal(single.internal.rows, flat.internal.rows[4])
+    assert not np.array_equal(flat.internal.rows[0], flat.internal.rows[1])

@@ -37,6 +37,8 @@ def test_overrides_are_case_insensitive_and_typed():
     (["LR=fast"], "LR=fast is not a number"),
     (["SHARE_PARAMS=maybe"], "is not a boolean"),
     (["ENV"], "is not KEY=value"),
+    (["ENV_PHYSICS=warp"], "unknown physics backend 'warp'"),
+    (["ENV=hopper", "ENV_FRAME_SKIP=2"], "unknown override(s) ['frame_skip']"),
 ])
 def test_invalid_values_fail_before_compiling_with_a_sentence(args, phrase):
     with pytest.raises(ConfigError, match=None) as err:
@@ -49,3 +51,21 @@ def test_config_is_frozen():
     with pytest.raises(Exception):
         cfg.lr = 1.0
     assert cfg.replace(lr=1e-3).lr == 1e-3
+
+
+def test_config_json_names_the_physics_used_and_resume_keeps_it(tmp_path):
+    import json
+
+    import envs
+    from imap_jax import host
+    cfg = parse_overrides(["ENV=swimmer"])
+    env = envs.make(cfg.env, **cfg.env_kwargs)
+    record = host.run_record(cfg, env)
+    assert record["env_physics"] == env.physics != "auto"
+    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(record))
+    resumed = host.config_of(tmp_path)
+    assert cfg.env_kwargs == {} and resumed.env_kwargs == {"physics": env.physics}
+    # an explicit choice is kept as given
+    explicit = parse_overrides(["ENV=swimmer", "ENV_PHYSICS=fast"])
+    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(host.run_record(explicit, env)))
+    assert host.config_of(tmp_path).env_kwargs == {"physics": "fast"}
