@@ -17,7 +17,8 @@ counted from the networks' kernels) is printed beside a matmul peak measured in 
 the PPO's own shapes. With COMPARE=fast (default, MaMuJoCo tasks) the same training loop is also
 timed with ENV_PHYSICS=fast (MJX), so the default physics' gain is a ratio from one run.
 Extra keys (besides Config keys): ITERS (timed iterations, default 2), MEM_SEEDS (default 5),
-BREAKDOWN (0 or 1), COMPARE (an ENV_PHYSICS value, or none).
+BREAKDOWN (0 or 1), COMPARE (an ENV_PHYSICS value, or none), TIME_SEEDS (1: also time the
+MEM_SEEDS vmapped seeds and project the paper's 10M steps x 5 seeds from that rate).
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
 
-BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast"}
+BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast", "time_seeds": 1}
 GIB = 2.0 ** 30
 
 
@@ -119,13 +120,20 @@ def main(argv):
     seeds = extra["mem_seeds"]
     keys = jax.random.split(key, seeds)
     states = jax.eval_shape(jax.vmap(trainer.init), keys)
-    chunk = jax.jit(jax.vmap(trainer.iteration))
-    mem = chunk.lower(states).compile().memory_analysis()
+    chunk = jax.jit(jax.vmap(trainer.iteration)).lower(states).compile()
+    mem = chunk.memory_analysis()
     if mem is not None:
         total = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
         print(f"memory, {seeds} vmapped seeds, one iteration: arguments {mem.argument_size_in_bytes / GIB:.2f} GiB, "
               f"outputs {mem.output_size_in_bytes / GIB:.2f} GiB, temporaries {mem.temp_size_in_bytes / GIB:.2f} GiB, "
               f"total {total / GIB:.2f} GiB (goal: fits 8 GiB)")
+    if extra["time_seeds"]:
+        seeded = jax.jit(jax.vmap(trainer.init))(keys)
+        t_seeds, _ = _timed(lambda s: chunk(s)[0], seeded, repeats=extra["iters"])
+        rate = seeds * steps / t_seeds
+        budget = 10e6 * 5 / rate / 3600
+        print(f"{seeds} vmapped seeds: {rate:10.0f} env steps/s in all ({t_seeds:.2f} s per iteration); "
+              f"the paper's budget (10M steps x 5 seeds) at this rate: {budget:.1f} h (goal <= 2.5 h)")
     print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB")
 
 

@@ -17,9 +17,10 @@ reward; combat: win rate in %). After each (task, entry) `results.json` is rewri
 numbers beside), `curves.png` and `boxes.png`. Entries already in results.json are skipped, so a
 killed experiment continues where it stopped (`RESTART=true` starts over).
 
-Budgets: `full` is the paper's (10M env steps, 5 seeds, Appendix C hyperparameters); `reduced`
-finishes in minutes per entry on a laptop CPU (2 seeds, small batches: a smoke-scale result, not
-the paper's). Options: `ENVS=a,b` and `ALGOS=label,label` subsets; `SEEDS`, `EVAL_EPISODES`,
+Budgets: `full` is the paper's (10M env steps, 5 seeds, Appendix C hyperparameters); `cpu` is the
+paper's setting at a CPU's budget (Appendix C sizes, epochs and episode lengths, 1M env steps,
+3 seeds: ~10 min per MaMuJoCo entry on 2 cores with native physics); `reduced` finishes in
+minutes per entry on a laptop CPU (2 seeds, small batches: a smoke-scale result, not the paper's). Options: `ENVS=a,b` and `ALGOS=label,label` subsets; `SEEDS`, `EVAL_EPISODES`,
 `OUT`; any other `KEY=value` is a Config override applied on top of the budget.
 `JUDGE=llm` entries need `LLM_URL` (an OpenAI-compatible server, docs/judges.md) and are skipped
 with a message when it is unset.
@@ -66,7 +67,7 @@ class Experiment:
 
 
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
-    Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP,),
+    Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP, IMAP_GA),
                "Table 'Performance on MAMuJoCo tasks' (total episode reward)"),
     Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_LLM),
                "Table 'Performance comparison on SMACv2 scenarios' (win rate %)"),
@@ -90,6 +91,10 @@ REDUCED = {
                "CKPT_EVERY=20"),
 }
 REDUCED_SEEDS, REDUCED_EVAL_EPISODES = 2, 8
+# cpu = the paper's setting (Appendix C defaults from Config) at 1M env steps
+CPU = {"continuous": ("TOTAL_STEPS=1000000",), "combat": ("TOTAL_STEPS=1000000",)}
+CPU_SEEDS, CPU_EVAL_EPISODES = 3, 8
+BUDGETS = ("reduced", "cpu", "full")
 EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "restart")
 
 
@@ -116,14 +121,16 @@ def parse(args: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
         else:
             overrides.append(arg)
     budget = opts.setdefault("budget", "reduced")
-    if budget not in ("reduced", "full"):
-        raise SystemExit(f"BUDGET={budget} is unknown; use reduced or full.")
+    if budget not in BUDGETS:
+        raise SystemExit(f"BUDGET={budget} is unknown; use one of {', '.join(BUDGETS)}.")
     return opts, overrides
 
 
 def _budget_overrides(budget: str, task: str, seeds: int) -> List[str]:
     if budget == "full":
         return [f"TOTAL_STEPS={FULL_STEPS}", f"SEEDS={seeds}", *FULL[family_of(task)]]
+    if budget == "cpu":
+        return [f"SEEDS={seeds}", *CPU[family_of(task)]]
     return [f"SEEDS={seeds}", *REDUCED[family_of(task)]]
 
 
@@ -221,9 +228,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0 if not argv else 2
     experiment = EXPERIMENTS[argv[0]]
     opts, overrides = parse(argv[1:])
-    full = opts["budget"] == "full"
-    opts["seeds"] = int(opts.get("seeds", FULL_SEEDS if full else REDUCED_SEEDS))
-    opts["eval_episodes"] = int(opts.get("eval_episodes", FULL_EVAL_EPISODES if full else REDUCED_EVAL_EPISODES))
+    seeds, episodes = {"full": (FULL_SEEDS, FULL_EVAL_EPISODES), "cpu": (CPU_SEEDS, CPU_EVAL_EPISODES),
+                       "reduced": (REDUCED_SEEDS, REDUCED_EVAL_EPISODES)}[opts["budget"]]
+    opts["seeds"] = int(opts.get("seeds", seeds))
+    opts["eval_episodes"] = int(opts.get("eval_episodes", episodes))
     opts["overrides"] = overrides
     tasks = opts["envs"].split(",") if "envs" in opts else list(experiment.tasks)
     labels = dict(experiment.entries)
