@@ -46,7 +46,8 @@ def scenario_namespace(name: str, episode_length: int):
 def synthetic_features(rng: np.random.Generator, n_allies: int, n_enemies: int,
                        count: int, max_steps: int, shields: bool) -> np.ndarray:
     """`[count, F]` random but consistent terminal features: dead units have 0 health,
-    deaths match, `won` means every enemy died, enemies mirror the allies' unit types."""
+    deaths match, `won` means every enemy died while an ally lives, `lost` the reverse (both
+    dead: a draw), enemies mirror the allies' unit types."""
     n_types = 3
     out = []
     for _ in range(count):
@@ -58,11 +59,12 @@ def synthetic_features(rng: np.random.Generator, n_allies: int, n_enemies: int,
         enemy_h = np.where(enemy_alive, rng.uniform(0.05, 1.0, n_enemies), 0.0)
         ally_s = ally_h * rng.random(n_allies) if shields else np.zeros(n_allies)
         enemy_s = enemy_h * rng.random(n_enemies) if shields else np.zeros(n_enemies)
-        won = float(not enemy_alive.any())
+        won = float(ally_alive.any() and not enemy_alive.any())
+        lost = float(enemy_alive.any() and not ally_alive.any())
         out.append(np.concatenate([
             ally_t, ally_h, ally_s, enemy_t, enemy_h, enemy_s,
             [n_allies - ally_alive.sum(), n_enemies - enemy_alive.sum(),
-             rng.integers(10, max_steps + 1), won]]))
+             rng.integers(10, max_steps + 1), lost, won]]))
     return np.asarray(out, np.float32)
 
 
@@ -112,8 +114,8 @@ def sample_pairs(num_episodes: int, num_pairs: int, rng: np.random.Generator
 
 
 def sparse_returns(features: np.ndarray) -> np.ndarray:
-    """`[...]` the combat env's sparse episode return: +1 for a win, -1 otherwise."""
-    return np.where(features[..., -1] > 0.5, 1.0, -1.0).astype(np.float32)
+    """`[...]` the combat env's sparse episode return: +1 won, -1 lost, 0 otherwise (SMACv2)."""
+    return np.asarray(combat_features.sparse_return(features), np.float32)
 
 
 # -- agreement -------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 It chooses actions in the agents' own action codes (`engine.ACTION_*`), so the same rules can
 drive either side: the enemies in every env step, or the allies (`CombatEnv.heuristic_actions`)
-for tests and baselines. For each living unit:
+for tests and baselines. For each living unit (targets are the units its weapon reaches: ground-
+only weapons ignore Medivacs):
   - if its previous target is alive and within its attack range (SMACv2's centre-to-centre
     `shoot_range`), attack it again;
   - else attack the nearest target in range;
@@ -56,7 +57,10 @@ def ai_actions(table: RaceTable, units: E.Units, last_actions: jax.Array, n: int
     dist_own = jnp.sqrt(jnp.sum(diff_own ** 2, axis=-1))
 
     has_healers = bool(table.is_healer.any())
-    fighters_view = jnp.broadcast_to(alive[other], (len(rows), len(other)))
+    # A fighter's candidates: the other side's living units its weapon reaches (no Medivac for
+    # a Marauder, Zealot, Zergling or Baneling).
+    reaches = jnp.asarray(table.can_hit)[t[rows][:, None], t[other][None, :]]
+    fighters_view = alive[other][None, :] & reaches
     if has_healers:
         # Candidates per row: enemies for fighters, hurt friends for healers; one padded width.
         max_health = jnp.asarray(table.max_health)[t[own]]

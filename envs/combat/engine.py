@@ -5,14 +5,24 @@ Every unit of both sides lives in one array axis of size U = n + m: allies `[0, 
 actions for the allies, the built-in AI's for the enemies. Target j of an attack refers to the
 j-th unit of the other side; of a heal (Medivac), to the j-th unit of its own side.
 
-Order within a step (all units simultaneously):
-  1. movement: move actions go `speed * dt` in their direction; a unit ordered to attack a target
-     beyond its reach closes in (at most `speed * dt`), as SC2 does for an attack order;
-  2. attacks and heals from the new positions: a unit fires when its target is within
-     `attack_range + both radii` and its cooldown ends within the step; damage goes to shields
-     first; splash (Colossus around the target, Baneling around itself) hits every enemy unit in
-     the disc; a Baneling dies when it bursts; Medivacs heal `heal_rate * dt`, paid in energy;
-  3. shields regenerate after `SHIELD_REGEN_DELAY` seconds without damage; energy regenerates.
+Order within a step:
+  1. movement (all units at once): move actions go `speed * dt` in their direction; a unit
+     ordered to attack a target beyond its reach closes in (at most `speed * dt`), as SC2 does
+     for an attack order;
+  2. attacks, one at a time in game-time order: a unit that can fire (target alive, within
+     `attack_range + both radii`, weapon reachable: ground-only weapons never hit air units)
+     fires at the moment its cooldown ends, `cooldown` seconds into the step; shots at the same
+     moment (e.g. every ready weapon, cooldown 0) go in a uniformly random order drawn per step,
+     so neither side is favoured. A shot is skipped when its shooter or its target died earlier
+     in the step (the shooter's weapon stays ready). Each hit goes to shields first (shield armor
+     0), the rest, minus the unit's armor (at least 0.5), to health; splash (Colossus around the
+     target, Baneling around itself) hits every enemy unit in the disc; a Baneling dies when it
+     bursts, and a Baneling killed before it burst bursts where it dies (a burst that kills
+     another Baneling sets off that one after the next shot);
+  3. heals of the Medivacs still alive, on targets still alive: `heal_rate * dt`, paid in energy,
+     started only with `MEDIVAC_HEAL_MIN_ENERGY`; heals do not stack (one Medivac per target,
+     the lowest index, heals);
+  4. shields regenerate after `SHIELD_REGEN_DELAY` seconds without damage; energy regenerates.
 Cooldowns run in continuous time, so fire rates match the stat table whatever the step length.
 """
 from __future__ import annotations
@@ -60,17 +70,14 @@ class Units:
     utype: jax.Array
 
 
-def spawn(table: RaceTable, pos: jax.Array, utype: jax.Array, u: jax.Array) -> Units:
-    """Units at full health, with initial cooldown `u * max cooldown` for uniforms `u` `[U]`
-    (a random phase breaks the symmetry of mirrored starts).
-    """
-    max_cd = jnp.asarray(table.cooldown)[utype]
+def spawn(table: RaceTable, pos: jax.Array, utype: jax.Array) -> Units:
+    """Units `[U]` at full health and shields, weapons ready (cooldown 0, as in SC2)."""
     is_healer = jnp.asarray(table.is_healer)[utype]
     return Units(
         pos=pos,
         health=jnp.asarray(table.max_health)[utype],
         shield=jnp.asarray(table.max_shield)[utype],
-        cooldown=u * max_cd,
+        cooldown=jnp.zeros(utype.shape),
         energy=jnp.where(is_healer, U.MEDIVAC_START_ENERGY, 0.0),
         since_damage=jnp.full(utype.shape, U.SHIELD_REGEN_DELAY),
         utype=utype,
@@ -102,18 +109,41 @@ def resolve_targets(table: RaceTable, utype: jax.Array, actions: jax.Array, n: i
     return jnp.clip(offset + j, 0, n + m - 1), valid
 
 
+MAX_HITS = 2                # the most hits one attack has (Zealot, Colossus)
+BURST_FLUSH = 3             # extra rounds after the last shot for Baneling burst chains
+
+
+def apply_hits(health: jax.Array, shield: jax.Array, raw: jax.Array, hits: jax.Array,
+               armor: jax.Array, mask: jax.Array) -> Tuple[jax.Array, jax.Array]:
+    """`hits` hits of `raw` damage on the units where `mask` `[U]`: shields first, then health.
+
+    A hit's part beyond the shields loses the unit's armor (at least `MIN_DAMAGE` is dealt);
+    shield damage is not reduced (shield armor 0). All arrays `[U]` except `hits` `[]`.
+    """
+    for h in range(MAX_HITS):
+        on = mask & (h < hits) & (health > 0)
+        to_shield = jnp.where(on, jnp.minimum(shield, raw - U.SHIELD_ARMOR), 0.0)
+        rest = raw - U.SHIELD_ARMOR - to_shield
+        hull = jnp.where(on & (rest > 0), jnp.maximum(rest - armor, U.MIN_DAMAGE), 0.0)
+        shield = shield - to_shield
+        health = jnp.maximum(health - hull, 0.0)
+    return health, shield
+
+
 def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: int,
-               dt: float = U.STEP_SECONDS) -> Tuple[Units, jax.Array, jax.Array]:
-    """Advance every unit by one env step.
+               key: jax.Array, dt: float = U.STEP_SECONDS) -> Tuple[Units, jax.Array, jax.Array]:
+    """Advance every unit by one env step (the order is in the module docstring).
 
     Args:
       table: the race's stat arrays.
       units: `[U]` units before the step.
       actions: `[U]` int32 action codes (allies' from the agents, enemies' from the AI).
       n, m: number of allies and enemies (static).
+      key: PRNG key for the order of simultaneous shots.
       dt: game seconds per env step.
     Returns:
-      (units after the step, fired `[U]` bool (attacked or healed), target `[U]` int32).
+      (units after the step, fired `[U]` bool (attacked or healed), target `[U]` int32 (-1 for
+      none)).
     """
     num = n + m
     idx = jnp.arange(num)
@@ -123,9 +153,13 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
     speed = jnp.asarray(table.speed)[t]
     radius = jnp.asarray(table.radius)[t]
     heals = jnp.asarray(table.is_healer)[t]
+    self_burst = jnp.asarray(table.splash_on_self)[t]
 
     target, named = resolve_targets(table, t, actions, n, m)
-    wants = alive & named & alive[target] & (target != idx)
+    tt = t[target]
+    valid_target = jnp.where(heals, jnp.asarray(table.healable)[tt],
+                             jnp.asarray(table.can_hit)[t, tt])
+    wants = alive & named & alive[target] & (target != idx) & valid_target
     reach = jnp.asarray(table.attack_range)[t] + radius + radius[target]
 
     # 1. movement
@@ -139,41 +173,76 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
                      jnp.where(wants[:, None], chase, 0.0))
     pos = jnp.clip(units.pos + jnp.where(alive[:, None], step, 0.0), 0.0, U.MAP_SIZE)
 
-    # 2. attacks and heals
+    # 2. attacks, in the order of their moments in the step
     dist = pairwise_distance(pos)
     in_reach = dist[idx, target] <= reach + REACH_TOLERANCE
     ready = units.cooldown < dt
-    fire = wants & in_reach & ready & ~heals
-    heal = wants & in_reach & heals
+    can_fire = wants & in_reach & ready & ~heals
+    moment = jnp.where(can_fire, units.cooldown, jnp.inf)
+    order = jnp.lexsort((jax.random.uniform(key, (num,)), moment))          # [U] shooters
 
-    hit_target = idx[None, :] == target[:, None]                              # [U, U]
-    splash_r = jnp.asarray(table.splash_radius)[t]
-    centre_dist = jnp.where(jnp.asarray(table.splash_on_self)[t][:, None], dist, dist[target])
     enemy_of = side[:, None] != side[None, :]
-    splashed = (splash_r[:, None] > 0) & (centre_dist <= splash_r[:, None]) & enemy_of
-    hits = fire[:, None] & (hit_target | splashed) & alive[None, :]
-    damage = jnp.asarray(table.damage)[t[:, None], t[None, :]]
-    incoming = jnp.sum(jnp.where(hits, damage, 0.0), axis=0)                  # [U]
+    reaches = jnp.asarray(table.can_hit)[t[:, None], t[None, :]] & enemy_of   # [U, U]
+    splash_r = jnp.asarray(table.splash_radius)[t]
+    centre_dist = jnp.where(self_burst[:, None], dist, dist[target])
+    splashed = (splash_r[:, None] > 0) & (centre_dist <= splash_r[:, None])
+    struck = (idx[None, :] == target[:, None]) | splashed                      # [U, U]
+    struck = struck & reaches
+    raw = jnp.asarray(table.hit)[t[:, None], t[None, :]]                        # [U, U]
+    hits = jnp.asarray(table.hits)[t]
+    armor = jnp.asarray(table.armor)[t]
+    has_banelings = bool(table.splash_on_self.any())
+    # A death burst hits each enemy in its disc once (Banelings' race has no shields).
+    burst_hits = (self_burst[:, None] & (dist <= splash_r[:, None]) & reaches)  # [U, U]
+    burst_damage = jnp.where(burst_hits, jnp.asarray(table.damage)[t[:, None], t[None, :]], 0.0)
 
-    shield_loss = jnp.minimum(units.shield, incoming)
+    def shot(carry, s):
+        health, shield, hit_by, fired, burst = carry
+        real = s >= 0
+        s = jnp.maximum(s, 0)
+        go = real & can_fire[s] & (health[s] > 0) & (health[target[s]] > 0)
+        mask = struck[s] & go & (health > 0)
+        health, shield = apply_hits(health, shield, raw[s], hits[s], armor, mask)
+        hit_by = hit_by | mask
+        fired = fired | (go & (idx == s))
+        if has_banelings:
+            bursts_now = go & self_burst[s] & (idx == s)
+            health = jnp.where(bursts_now, 0.0, health)
+            burst = burst | bursts_now
+            dying = self_burst & alive & (health <= 0) & ~burst
+            incoming = jnp.sum(jnp.where(dying[:, None], burst_damage, 0.0), axis=0)
+            hit_by = hit_by | ((incoming > 0) & (health > 0))
+            health = jnp.maximum(health - incoming, 0.0)
+            burst = burst | dying
+        return (health, shield, hit_by, fired, burst), None
+
+    shooters = order.astype(jnp.int32)
+    if has_banelings:
+        shooters = jnp.concatenate([shooters, jnp.full(BURST_FLUSH, -1, jnp.int32)])
+    init = (units.health, units.shield, jnp.zeros(num, bool), jnp.zeros(num, bool),
+            jnp.zeros(num, bool))
+    (health, shield, hit_by, fired, _), _ = jax.lax.scan(shot, init, shooters)
+
+    # 3. heals
     max_health = jnp.asarray(table.max_health)[t]
-    missing = max_health[target] - units.health[target]
+    heal = (wants & in_reach & heals & (units.energy >= U.MEDIVAC_HEAL_MIN_ENERGY)
+            & (health > 0) & (health[target] > 0))
+    earlier = heal[None, :] & (target[None, :] == target[:, None]) & (idx[None, :] < idx[:, None])
+    heal = heal & ~jnp.any(earlier, axis=1)                                    # no stacking
     heal_amount = jnp.where(
         heal,
         jnp.minimum(jnp.minimum(jnp.asarray(table.heal_rate)[t] * dt,
-                                units.energy * U.MEDIVAC_HP_PER_ENERGY), missing),
+                                units.energy * U.MEDIVAC_HP_PER_ENERGY),
+                    max_health[target] - health[target]),
         0.0,
     )
-    healed = jnp.sum(jnp.where(hit_target, heal_amount[:, None], 0.0), axis=0)
-    health = jnp.clip(units.health - (incoming - shield_loss) + healed, 0.0, max_health)
-    burst = fire & jnp.asarray(table.splash_on_self)[t]
-    health = jnp.where(alive & ~burst, health, 0.0)
+    healed = jnp.zeros(num).at[target].add(heal_amount)
+    health = jnp.where(health > 0, jnp.minimum(health + healed, max_health), 0.0)
 
-    # 3. shields, energy, cooldowns
-    damaged = incoming > 0
-    since = jnp.where(damaged, 0.0, units.since_damage + dt)
+    # 4. shields, energy, cooldowns
+    since = jnp.where(hit_by, 0.0, units.since_damage + dt)
     regen = jnp.where(since >= U.SHIELD_REGEN_DELAY, U.SHIELD_REGEN_PER_SECOND * dt, 0.0)
-    shield = jnp.minimum(units.shield - shield_loss + regen, jnp.asarray(table.max_shield)[t])
+    shield = jnp.minimum(shield + regen, jnp.asarray(table.max_shield)[t])
     shield = jnp.where(health > 0, shield, 0.0)
     energy = jnp.where(
         heals & (health > 0),
@@ -182,8 +251,8 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
         0.0,
     )
     max_cd = jnp.asarray(table.cooldown)[t]
-    cooldown = jnp.where(fire, units.cooldown + max_cd - dt,
+    cooldown = jnp.where(fired, units.cooldown + max_cd - dt,
                          jnp.maximum(units.cooldown - dt, 0.0))
     new = Units(pos=pos, health=health, shield=shield, cooldown=cooldown, energy=energy,
                 since_damage=since, utype=t)
-    return new, fire | heal, jnp.where(wants, target, -1)
+    return new, fired | heal, jnp.where(wants, target, -1)

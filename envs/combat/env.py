@@ -17,9 +17,13 @@ Global state (SMAC `get_state`, `state_last_action=True`):
                                   map centre, / 32), (shield), type one-hot; zeros when dead
     enemies   [m, 2 + S + T]      health, x, y, (shield), type one-hot
     actions   [n, num_actions]    the allies' last actions, one-hot
-Episode end: `terminated` when one side has no fighting unit left (a side reduced to Medivacs
-counts as beaten, as in SMACv2); `truncated` at `episode_length` steps otherwise. A win means
-every enemy fighter died while an ally fighter lives; a double wipe is a loss.
+Episode end (SMACv2's `update_units`): `terminated` when one side has no fighting unit left (a
+side reduced to Medivacs counts as beaten); `truncated` at `episode_length` steps (200, SMACv2's
+`10gen_*` maps) otherwise. A win means every enemy fighter died while an ally fighter lives; a
+loss, the reverse; when both sides' fighters die in the same step it is a draw for protoss and
+zerg and a loss for terran (SMACv2 checks "only Medivacs left" on the allies first).
+Sparse reward: +1 won, -1 lost, 0 for a draw, `timeout_reward` (0 as in SMACv2, or -1) at a
+time-out, 0 on every other step.
 """
 from __future__ import annotations
 
@@ -37,14 +41,16 @@ from envs.combat import units as U
 from envs.combat.enemy_ai import ai_actions
 from envs.core import EnvState, agent_ids, select_tree, update_episode_metrics
 
-EPISODE_LENGTH = 100
+EPISODE_LENGTH = 200       # SMACv2 `10gen_*` maps (5v5, 10v10, 10v11)
+TIMEOUT_REWARD = 0.0       # SMACv2: a time-out has no outcome
 REWARDS = ("sparse", "dense")
 # SMAC's dense reward (`reward_battle`, `reward_only_positive=True`, `reward_scale=True`).
 REWARD_DEATH_VALUE = 10.0
 REWARD_WIN = 200.0
 REWARD_SCALE_RATE = 20.0
 MOVE_PROBE = 1.0          # a move is available if the unit stays on the map after this far
-METRIC_NAMES = ("won", "lost", "ally_health", "enemy_health", "ally_deaths", "enemy_deaths")
+METRIC_NAMES = ("won", "lost", "draw", "ally_health", "enemy_health", "ally_deaths",
+                "enemy_deaths")
 
 
 @struct.dataclass
@@ -57,6 +63,7 @@ class Internal:
       fired: `[U]` bool, attacked or healed in the last step (for rendering).
       target: `[U]` int32 global index of the last step's target, -1 for none.
       steps: `[]` int32 steps taken in this episode.
+      key: PRNG key of the engine (order of simultaneous shots), split every step.
     """
 
     units: E.Units
@@ -64,6 +71,7 @@ class Internal:
     fired: jax.Array
     target: jax.Array
     steps: jax.Array
+    key: jax.Array
 
 
 class CombatEnv:
@@ -73,13 +81,15 @@ class CombatEnv:
     action_size = 1
 
     def __init__(self, name: str, reward: str = "sparse", episode_length: int = EPISODE_LENGTH,
-                 p_reflect: float = scenarios.P_REFLECT):
+                 p_reflect: float = scenarios.P_REFLECT, timeout_reward: float = TIMEOUT_REWARD):
         if not 0.0 <= p_reflect <= 1.0:
             raise ValueError(f"p_reflect must be in [0, 1], got {p_reflect}")
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
         if episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        if not -1.0 <= timeout_reward <= 0.0:
+            raise ValueError(f"timeout_reward must be in [-1, 0] (SMACv2: 0), got {timeout_reward}")
         sc = scenarios.scenario(name)
         self.name = name
         self.reward_kind = reward
@@ -89,6 +99,7 @@ class CombatEnv:
         self.num_enemies = m = sc.num_enemies
         self.num_agents = n
         self.episode_length = int(episode_length)
+        self.timeout_reward = float(timeout_reward)
         self.table = U.race_table(sc.race)
         self.unit_type_names = F.RACE_UNITS[sc.race]
         self.num_types = len(self.unit_type_names)
@@ -135,7 +146,8 @@ class CombatEnv:
         moves = jnp.all((probe >= 0) & (probe <= U.MAP_SIZE), axis=-1)            # [n, 4]
         d_enemy = jnp.linalg.norm(units.pos[n:][None] - pos[:, None], axis=-1)   # [n, m]
         d_ally = jnp.linalg.norm(pos[None] - pos[:, None], axis=-1)              # [n, n]
-        attack = alive[n:][None] & (d_enemy <= shoot[:, None]) & ~heals[:, None]
+        reachable = jnp.asarray(self.table.can_hit)[t[:, None], units.utype[n:][None, :]]
+        attack = alive[n:][None] & (d_enemy <= shoot[:, None]) & reachable
         healable = jnp.asarray(self.table.healable)[t] & alive[:n]
         heal = healable[None] & ~np.eye(n, dtype=bool) & (d_ally <= shoot[:, None]) & heals[:, None]
         width = self.num_actions - E.NUM_NON_TARGET
@@ -196,7 +208,7 @@ class CombatEnv:
                                 jnp.where(alive[n:], enemy, 0.0).reshape(-1),
                                 last.reshape(-1)])
 
-    def features(self, internal: Internal, won: jax.Array) -> jax.Array:
+    def features(self, internal: Internal, won: jax.Array, lost: jax.Array) -> jax.Array:
         """`[num_features]` episode features (`envs.combat.features` layout)."""
         n = self.num_allies
         units = internal.units
@@ -204,7 +216,7 @@ class CombatEnv:
         dead = units.health <= 0
         t = units.utype.astype(jnp.float32)
         return F.pack(t[:n], health[:n], shield[:n], t[n:], health[n:], shield[n:],
-                      jnp.sum(dead[:n]), jnp.sum(dead[n:]), internal.steps, won)
+                      jnp.sum(dead[:n]), jnp.sum(dead[n:]), internal.steps, lost, won)
 
     def fighters_left(self, units: E.Units) -> Tuple[jax.Array, jax.Array]:
         """(allies, enemies) `[]` bool: the side still has a living non-Medivac unit."""
@@ -212,10 +224,13 @@ class CombatEnv:
         fighting = (units.health > 0) & ~jnp.asarray(self.table.is_healer)[units.utype]
         return jnp.any(fighting[:n]), jnp.any(fighting[n:])
 
-    def outcome(self, units: E.Units) -> Tuple[jax.Array, jax.Array]:
-        """(won `[]`, terminated `[]`): fighters (non-Medivacs) left on each side decide."""
+    def outcome(self, units: E.Units) -> Tuple[jax.Array, jax.Array, jax.Array]:
+        """(won, lost, terminated), each `[]` bool: fighters (non-Medivacs) left on each side
+        decide; both sides wiped out in one step is a draw, except for terran (a loss)."""
         allies_left, enemies_left = self.fighters_left(units)
-        return allies_left & ~enemies_left, ~(allies_left & enemies_left)
+        wiped_is_loss = self.race == "terran"
+        lost = ~allies_left & (enemies_left | wiped_is_loss)
+        return allies_left & ~enemies_left, lost, ~(allies_left & enemies_left)
 
     def _max_reward(self, units: E.Units) -> jax.Array:
         n = self.num_allies
@@ -234,16 +249,17 @@ class CombatEnv:
         raw = jnp.maximum(delta + kills, 0.0) + jnp.where(won, REWARD_WIN, 0.0)
         return raw * REWARD_SCALE_RATE / self._max_reward(before)
 
-    def _metrics(self, units: E.Units, won: jax.Array) -> Dict[str, jax.Array]:
+    def _metrics(self, units: E.Units, won: jax.Array, lost: jax.Array, terminated: jax.Array
+                 ) -> Dict[str, jax.Array]:
         n = self.num_allies
         t = units.utype
         cap = jnp.asarray(self.table.max_health)[t] + jnp.asarray(self.table.max_shield)[t]
         hp = units.health + units.shield
         dead = (units.health <= 0).astype(jnp.float32)
-        allies_left, enemies_left = self.fighters_left(units)
         return {
             "won": won.astype(jnp.float32),
-            "lost": (enemies_left & ~allies_left).astype(jnp.float32),
+            "lost": lost.astype(jnp.float32),
+            "draw": (terminated & ~won & ~lost).astype(jnp.float32),
             "ally_health": jnp.sum(hp[:n]) / jnp.sum(cap[:n]),
             "enemy_health": jnp.sum(hp[n:]) / jnp.sum(cap[n:]),
             "ally_deaths": jnp.sum(dead[:n]),
@@ -254,22 +270,22 @@ class CombatEnv:
     def reset(self, key: jax.Array) -> EnvState:
         """First state of an episode drawn from `key`."""
         n, m = self.num_allies, self.num_enemies
-        key_start, key_next = jax.random.split(key)
-        utype, pos, u_cooldown = scenarios.sample_start(
+        key_start, key_engine, key_next = jax.random.split(key, 3)
+        utype, pos = scenarios.sample_start(
             key_start, self.table.weights, self.table.exception, n, m, self.p_reflect)
-        units = E.spawn(self.table, pos, utype, u_cooldown)
+        units = E.spawn(self.table, pos, utype)
         internal = Internal(units=units, last_actions=jnp.zeros(n + m, jnp.int32),
                             fired=jnp.zeros(n + m, bool), target=jnp.full(n + m, -1, jnp.int32),
-                            steps=jnp.zeros((), jnp.int32))
+                            steps=jnp.zeros((), jnp.int32), key=key_engine)
         avail = self.avail_actions(units)
         obs = self.observe(units, avail)
         gs = self.global_state(internal)
         false = jnp.zeros((), bool)
         metrics = {"episode_return": jnp.zeros(()), "episode_length": jnp.zeros((), jnp.int32)}
-        metrics.update(self._metrics(units, false))
+        metrics.update(self._metrics(units, false, false, false))
         return EnvState(obs=obs, global_state=gs, reward=jnp.zeros(()), terminated=false,
                         truncated=false, final_obs=obs, final_global_state=gs,
-                        avail_actions=avail, features=self.features(internal, false),
+                        avail_actions=avail, features=self.features(internal, false, false),
                         metrics=metrics, internal=internal, key=key_next)
 
     def enemy_actions(self, internal: Internal) -> jax.Array:
@@ -285,34 +301,41 @@ class CombatEnv:
     def advance(self, internal: Internal, actions: jax.Array
                 ) -> Tuple[Internal, jax.Array, jax.Array]:
         """One step without auto-reset: (internal after, won `[]`, terminated `[]`)."""
+        nxt, won, _, terminated = self._advance(internal, actions)
+        return nxt, won, terminated
+
+    def _advance(self, internal: Internal, actions: jax.Array):
+        """`advance` with `lost` too: (internal, won, lost, terminated)."""
         alive = internal.units.health[:self.num_allies] > 0
         actions = jnp.where(alive, actions.astype(jnp.int32), E.ACTION_NOOP)
         joint = jnp.concatenate([actions, self.enemy_actions(internal)])
+        key_step, key_next = jax.random.split(internal.key)
         units, fired, target = E.step_units(self.table, internal.units, joint,
-                                            self.num_allies, self.num_enemies)
-        won, terminated = self.outcome(units)
+                                            self.num_allies, self.num_enemies, key_step)
+        won, lost, terminated = self.outcome(units)
         nxt = Internal(units=units, last_actions=joint, fired=fired, target=target,
-                       steps=internal.steps + 1)
-        return nxt, won, terminated
+                       steps=internal.steps + 1, key=key_next)
+        return nxt, won, lost, terminated
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState:
         """Apply the allies' `[n]` actions, the AI's for the enemies; auto-reset when done."""
         key_reset, key_next = jax.random.split(state.key)
-        internal, won, terminated = self.advance(state.internal, actions)
+        internal, won, lost, terminated = self._advance(state.internal, actions)
         truncated = ~terminated & (internal.steps >= self.episode_length)
         done = terminated | truncated
         dense = self.dense_reward(state.internal.units, internal.units, won)
-        sparse = jnp.where(done, jnp.where(won, 1.0, -1.0), 0.0)
+        outcome = jnp.where(won, 1.0, jnp.where(lost, -1.0, 0.0))
+        sparse = jnp.where(terminated, outcome, jnp.where(truncated, self.timeout_reward, 0.0))
         reward = sparse if self.reward_kind == "sparse" else dense
 
         avail = self.avail_actions(internal.units)
         obs = self.observe(internal.units, avail)
         gs = self.global_state(internal)
         metrics = update_episode_metrics(state, dense, done)
-        metrics.update(self._metrics(internal.units, won))
+        metrics.update(self._metrics(internal.units, won, lost, terminated))
         reached = EnvState(obs=obs, global_state=gs, reward=reward, terminated=terminated,
                            truncated=truncated, final_obs=obs, final_global_state=gs,
-                           avail_actions=avail, features=self.features(internal, won),
+                           avail_actions=avail, features=self.features(internal, won, lost),
                            metrics=metrics, internal=internal, key=key_next)
         fresh = self.reset(key_reset)
         return reached.replace(

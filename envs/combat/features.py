@@ -16,7 +16,11 @@ Layout for `n` allies and `m` enemies (`F = 3n + 3m + 4`):
     ally_deaths      number of dead allies
     enemy_deaths     number of dead enemies
     steps            episode length in env steps
-    won              1.0 if every enemy died, else 0.0
+    lost             1.0 if the episode was lost (the enemy won), else 0.0
+    won              1.0 if every enemy fighter died while an ally fighter lives, else 0.0
+
+`lost` and `won` are the last two entries for every n, m (`sparse_return` reads them); neither is
+set for a draw (both sides wiped out in one step, protoss/zerg) or a time-out.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ RACE_UNITS: Dict[str, Tuple[str, ...]] = {
 }
 
 _PER_UNIT = ("type", "health", "shield")
-_SCALARS = ("ally_deaths", "enemy_deaths", "steps", "won")
+_SCALARS = ("ally_deaths", "enemy_deaths", "steps", "lost", "won")
 
 
 def num_features(n_allies: int, n_enemies: int) -> int:
@@ -66,8 +70,14 @@ def unpack(features, n_allies: int, n_enemies: int) -> Dict[str, object]:
     return out
 
 
+def sparse_return(features):
+    """`[..., F]` -> `[...]` SMACv2's sparse episode return: +1 won, -1 lost, 0 otherwise (draw
+    or time-out; an env built with `timeout_reward=-1` scores its time-outs -1 instead)."""
+    return features[..., -1] - features[..., -2]
+
+
 def pack(ally_type, ally_health, ally_shield, enemy_type, enemy_health, enemy_shield,
-         ally_deaths, enemy_deaths, steps, won):
+         ally_deaths, enemy_deaths, steps, lost, won):
     """Inverse of `unpack` for one episode: `[n]`/`[m]` arrays and `[]` scalars -> `[F]` float32.
 
     Uses jax.numpy, so it runs inside jit (the combat env calls it every step).
@@ -75,7 +85,7 @@ def pack(ally_type, ally_health, ally_shield, enemy_type, enemy_health, enemy_sh
     import jax.numpy as jnp
 
     rows = [ally_type, ally_health, ally_shield, enemy_type, enemy_health, enemy_shield]
-    scalars = [ally_deaths, enemy_deaths, steps, won]
+    scalars = [ally_deaths, enemy_deaths, steps, lost, won]
     return jnp.concatenate(
         [jnp.asarray(r, jnp.float32).reshape(-1) for r in rows]
         + [jnp.asarray(s, jnp.float32).reshape(1) for s in scalars]

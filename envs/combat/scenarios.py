@@ -155,14 +155,11 @@ def position_uniforms(n: int, m: int) -> int:
 
 
 def sample_start(key: jax.Array, weights: np.ndarray, exception: np.ndarray, n: int, m: int,
-                 p_reflect: float = P_REFLECT) -> Tuple[jax.Array, jax.Array, jax.Array]:
-    """One episode's start from one key: types `[n + m]`, positions `[n + m, 2]` and
-    `[n + m]` uniforms left for the initial cooldowns.
-    """
+                 p_reflect: float = P_REFLECT) -> Tuple[jax.Array, jax.Array]:
+    """One episode's start from one key: types `[n + m]` and positions `[n + m, 2]`."""
     k_types = team_uniforms(n) + team_uniforms(max(m - n, 0))
     k_pos = position_uniforms(n, m)
-    u = jax.random.uniform(key, (k_types + k_pos + n + m,))
+    u = jax.random.uniform(key, (k_types + k_pos,))
     ally_t, enemy_t = sample_types(u[:k_types], weights, exception, n, m)
-    ally_p, enemy_p = sample_positions(u[k_types:k_types + k_pos], n, m, p_reflect)
-    return (jnp.concatenate([ally_t, enemy_t]), jnp.concatenate([ally_p, enemy_p]),
-            u[k_types + k_pos:])
+    ally_p, enemy_p = sample_positions(u[k_types:], n, m, p_reflect)
+    return jnp.concatenate([ally_t, enemy_t]), jnp.concatenate([ally_p, enemy_p])

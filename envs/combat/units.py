@@ -9,9 +9,8 @@ Sources:
     attack ranges (`unit_shoot_range`, with `min_attack_range: 2` from
     `smacv2/examples/configs/sc2_gen_*.yaml`) and maximum shields (`unit_max_shield`).
 
-Simplifications (see docs/combat.md): armor is subtracted from every hit, shields included; the
-Colossus' line attack is modelled as splash in a disc around its target; no upgrades; no
-collisions between units.
+Simplifications (see docs/combat.md): the Colossus' line attack is modelled as splash in a disc
+around its target; no upgrades; no collisions between units.
 
 All times are in game seconds at Faster speed, distances in map units.
 """
@@ -31,13 +30,17 @@ STEP_SECONDS = GAME_LOOPS_PER_STEP / GAME_LOOPS_PER_SECOND
 
 MAP_SIZE = 32.0                  # SMACv2's 32x32 map
 MIN_ATTACK_RANGE = 2.0           # SMACv2 `min_attack_range`: melee units may be ordered from 2
-SHIELD_REGEN_PER_SECOND = 2.0    # protoss shields, after the delay below without damage
-SHIELD_REGEN_DELAY = 7.0
+# Protoss shields: 2 per Normal-speed second = 2.8 per Faster second, after 10 Normal seconds
+# (= 7.14 Faster seconds) without damage (Liquipedia "Shields"; SC2 game speed Faster = 1.4x).
+SHIELD_REGEN_PER_SECOND = 2.8
+SHIELD_REGEN_DELAY = 10.0 / 1.4
+SHIELD_ARMOR = 0.0               # shields have their own armor (0 without upgrades)
 MIN_DAMAGE = 0.5                 # SC2: armor never reduces a hit below 0.5
 MEDIVAC_HP_PER_ENERGY = 3.0      # Heal costs 1 energy per 3 health restored
 MEDIVAC_START_ENERGY = 50.0
 MEDIVAC_MAX_ENERGY = 200.0
 MEDIVAC_ENERGY_PER_SECOND = 0.7875
+MEDIVAC_HEAL_MIN_ENERGY = 5.0    # Heal needs 5 energy to start
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +65,8 @@ class UnitStats:
     splash_radius: float = 0.0     # > 0: area damage around the target (or the unit itself)
     splash_on_self: bool = False   # Baneling: explodes where it stands and dies
     heal_rate: float = 0.0         # > 0: heals a friendly biological unit instead of attacking
+    air: bool = False              # Medivac: only anti-air weapons hit it
+    hits_air: bool = True          # False for ground-only weapons (melee, Punisher Grenades)
 
 
 UNITS: Dict[str, UnitStats] = {
@@ -69,24 +74,25 @@ UNITS: Dict[str, UnitStats] = {
     "stalker": UnitStats(80, 80, 1, 13, 1, 5, "armored", 1.34, 6, 10, 4.13, 0.625,
                          light=False, armored=True, biological=False),
     "zealot": UnitStats(100, 50, 1, 8, 2, 0, "", 0.86, 0.1, 9, 3.15, 0.5,
-                        light=True, armored=False, biological=True),
+                        light=True, armored=False, biological=True, hits_air=False),
     "colossus": UnitStats(200, 150, 1, 10, 2, 5, "light", 1.07, 7, 10, 3.15, 1.0,
-                          light=False, armored=True, biological=False, splash_radius=1.0),
+                          light=False, armored=True, biological=False, splash_radius=1.0,
+                          hits_air=False),
     # Terran
     "marine": UnitStats(45, 0, 0, 6, 1, 0, "", 0.61, 5, 9, 3.15, 0.375,
                         light=True, armored=False, biological=True),
     "marauder": UnitStats(125, 0, 1, 10, 1, 10, "armored", 1.07, 6, 10, 3.15, 0.5625,
-                          light=False, armored=True, biological=True),
+                          light=False, armored=True, biological=True, hits_air=False),
     "medivac": UnitStats(150, 0, 1, 0, 0, 0, "", 1.0, 4, 11, 3.5, 0.75,
-                         light=False, armored=True, biological=False, heal_rate=12.6),
+                         light=False, armored=True, biological=False, heal_rate=12.6, air=True),
     # Zerg
     "zergling": UnitStats(35, 0, 0, 5, 1, 0, "", 0.497, 0.1, 8, 4.13, 0.375,
-                          light=True, armored=False, biological=True),
+                          light=True, armored=False, biological=True, hits_air=False),
     "hydralisk": UnitStats(90, 0, 0, 12, 1, 0, "", 0.59, 5, 9, 3.15, 0.625,
                            light=True, armored=False, biological=True),
     "baneling": UnitStats(30, 0, 0, 16, 1, 19, "light", 1.0, 0.25, 8, 3.5, 0.375,
                           light=False, armored=False, biological=True,
-                          splash_radius=2.2, splash_on_self=True),
+                          splash_radius=2.2, splash_on_self=True, hits_air=False),
 }
 
 # SMACv2 `sc2_gen_{race}.yaml` `team_gen.weights`, in RACE_UNITS order.
@@ -108,8 +114,11 @@ RACE_EXCEPTIONS: Dict[str, tuple] = {
 class RaceTable:
     """Per-type stats of one race as arrays indexed by the type index (`[T]`, T = 3).
 
-    `damage[a, b]` is the damage of one attack of type a against type b, armor and bonus
-    applied (`[T, T]`); `shoot_range` is SMACv2's centre-to-centre range for the attack mask.
+    `hit[a, b]` is the damage of one hit of type a against type b with its bonus, before armor
+    or shields (`[T, T]`); `hits[a]` the hits per attack; `damage[a, b]` one attack's damage
+    against hull (all hits, armor applied: the stat table's "damage vs"); `can_hit[a, b]` whether
+    a's weapon reaches b (ground-only weapons do not reach air units); `shoot_range` is SMACv2's
+    centre-to-centre range for the attack mask.
     """
 
     names: tuple
@@ -128,18 +137,28 @@ class RaceTable:
     heal_rate: np.ndarray
     is_healer: np.ndarray
     healable: np.ndarray
+    armor: np.ndarray
+    hit: np.ndarray
+    hits: np.ndarray
     damage: np.ndarray
+    can_hit: np.ndarray
     has_shields: bool
 
 
-def hit_damage(attacker: UnitStats, target: UnitStats) -> float:
-    """Damage of one attack (all its hits) of `attacker` on `target`."""
-    if attacker.heal_rate > 0:
+def raw_hit(attacker: UnitStats, target: UnitStats) -> float:
+    """Damage of one hit of `attacker` on `target`, bonus included, before armor or shields."""
+    if attacker.heal_rate > 0 or (target.air and not attacker.hits_air):
         return 0.0
     bonus = {"light": target.light, "armored": target.armored, "": False}[attacker.bonus_vs]
-    per_hit = max(attacker.damage + (attacker.bonus if bonus else 0.0) - target.armor,
-                  MIN_DAMAGE)
-    return attacker.hits * per_hit
+    return attacker.damage + (attacker.bonus if bonus else 0.0)
+
+
+def hit_damage(attacker: UnitStats, target: UnitStats) -> float:
+    """Damage of one attack (all its hits) of `attacker` on `target`'s hull (no shields)."""
+    raw = raw_hit(attacker, target)
+    if raw == 0.0:
+        return 0.0
+    return attacker.hits * max(raw - target.armor, MIN_DAMAGE)
 
 
 def race_table(race: str) -> RaceTable:
@@ -168,6 +187,11 @@ def race_table(race: str) -> RaceTable:
         heal_rate=col("heal_rate"),
         is_healer=is_healer,
         healable=col("biological", bool) & ~is_healer,
+        armor=col("armor"),
+        hit=np.array([[raw_hit(a, b) for b in stats] for a in stats], dtype=np.float32),
+        hits=col("hits", np.int32),
         damage=np.array([[hit_damage(a, b) for b in stats] for a in stats], dtype=np.float32),
+        can_hit=np.array([[a.heal_rate == 0 and (a.hits_air or not b.air) for b in stats]
+                          for a in stats]),
         has_shields=bool(col("shield").max() > 0),
     )

@@ -1,7 +1,8 @@
 """The combat grid: contract, masks, bounds, mechanics, sampling and the built-in AI.
 
 Two compiled rollouts are shared by the module: terran_10_vs_11 (medivacs, the extra enemy,
-both start layouts) under random valid actions, and protoss_5_vs_5 with mirrored (reflect)
+both start layouts), half the envs' allies played by the built-in AI, half by random valid
+actions, and protoss_5_vs_5 with mirrored (reflect)
 starts, where some envs play the built-in AI against the AI and the rest play random actions.
 """
 import jax
@@ -15,7 +16,7 @@ from envs.combat import features as F
 from envs.combat import units as U
 from envs.core import UnknownNameError
 
-T_STEPS = 100           # >= one full episode per env (episode_length = 100)
+T_STEPS = 100           # >= one full episode per env (AI battles end within ~90 steps)
 B_SMALL = 8
 B_AI = 384              # AI vs AI episodes (mirrored starts)
 B_RANDOM = 128          # random team vs AI episodes
@@ -69,7 +70,7 @@ def make_rollout(env, num_envs, num_ai):
 @pytest.fixture(scope="module")
 def terran():
     env = envs.make("terran_10_vs_11")
-    run = make_rollout(env, B_SMALL, 0)
+    run = make_rollout(env, B_SMALL, B_SMALL // 2)
     return env, run, run(jax.random.PRNGKey(0))
 
 
@@ -97,11 +98,14 @@ def test_names_and_contract_attributes():
         assert env.action_sizes == (env.num_actions,) * n
         assert env.obs_sizes == (env.obs_size,) * n
         assert env.unit_type_names == F.RACE_UNITS[env.race]
-        assert env.num_features == len(env.feature_names) == 3 * (n + m) + 4
+        assert env.num_features == len(env.feature_names) == 3 * (n + m) + 5
+        assert env.episode_length == 200 and env.timeout_reward == 0.0
     with pytest.raises(UnknownNameError, match="protoss_5_vs_5"):
         envs.combat.make("protoss_3_vs_3")
     with pytest.raises(ValueError):
         envs.make("zerg_5_vs_5", reward="shaped")
+    with pytest.raises(ValueError, match="timeout_reward"):
+        envs.make("zerg_5_vs_5", timeout_reward=1.0)
 
 
 def test_shapes_and_masks(terran):
@@ -128,9 +132,9 @@ def test_shapes_and_masks(terran):
     heal = avail[..., 6:6 + n] & healer[..., None]
     heal_ok = rec["alive_before"][..., None, :n] & ~env.table.is_healer[utype][..., None, :]
     assert not (heal & ~heal_ok).any()
-    # Random actions are drawn from the mask.
+    # Random actions are drawn from the mask (the second half of the envs).
     taken = np.take_along_axis(avail, rec["actions"][..., None], axis=-1)[..., 0]
-    assert taken.all()
+    assert taken[:, B_SMALL // 2:].all()
 
 
 def test_health_and_shields_stay_in_bounds(terran, protoss):
@@ -167,19 +171,30 @@ def test_deterministic_per_key(terran):
     assert not np.array_equal(rec["obs"][0], other["obs"][0])
 
 
-def test_sparse_reward_is_plus_minus_one_per_episode(terran, protoss):
-    for rec in (terran[2], protoss[1]):
+def test_sparse_reward_is_won_minus_lost_per_episode(terran, protoss):
+    wins = 0
+    for env, rec in ((terran[0], terran[2]), (protoss[0], protoss[1])):
         done, reward = rec["done"], rec["reward"]
         assert (reward[~done] == 0).all()
-        np.testing.assert_array_equal(reward[done], np.where(rec["won"][done] > 0, 1.0, -1.0))
-        assert set(np.unique(reward[done])) <= {-1.0, 1.0}
+        # +1 won, -1 lost, 0 for a draw or a time-out (SMACv2).
+        np.testing.assert_array_equal(reward[done], (rec["won"] - rec["lost"])[done])
+        np.testing.assert_array_equal(reward[done], F.sparse_return(rec["features"][done]))
+        assert not (rec["won"] * rec["lost"]).any()
+        assert (reward[rec["truncated"]] == 0).all()
         # An episode ends by termination or by the limit, never both.
         assert not (rec["terminated"] & rec["truncated"]).any()
-        assert (rec["length"][rec["truncated"]] == 100).all()
-        # A win's dense SMAC return is at least the scaled maximum (all enemy hp, kills, win
-        # bonus: 20); regenerated shields can be damaged again.
+        assert (rec["length"][rec["truncated"]] == env.episode_length).all()
+        # A win's dense SMAC return is the scaled maximum (all enemy hp, kills, win bonus: 20)
+        # less what the surviving enemies (Medivacs) kept; regenerated shields add to it.
         won = done & (rec["won"] > 0)
-        assert (rec["episode_return"][won] >= 20.0 - 1e-3).all()
+        f = F.unpack(rec["features"][won], env.num_allies, env.num_enemies)
+        et = f["enemy_type"].astype(int)
+        full = env.table.max_health[et] + env.table.max_shield[et]
+        survivors = np.sum(np.where(f["enemy_health"] > 0, full + 10.0, 0.0), axis=-1)
+        total = np.sum(full, axis=-1) + 10.0 * env.num_enemies + 200.0
+        wins += won.sum()
+        assert (rec["episode_return"][won] >= 20.0 * (1 - survivors / total) - 1e-3).all()
+    assert wins > 0
 
 
 def test_features_at_episode_end(protoss):
@@ -225,7 +240,8 @@ def test_ai_beats_random_and_is_even_with_itself(protoss):
 
 def _engine_step(race, units, actions, n, m):
     table = U.race_table(race)
-    return jax.jit(lambda u, a: E.step_units(table, u, a, n, m))(units, jnp.asarray(actions))
+    return jax.jit(lambda u, a: E.step_units(table, u, a, n, m, jax.random.PRNGKey(0)))(
+        units, jnp.asarray(actions))
 
 
 def _units(race, types, pos, health=None, shield=None, cooldown=None, since=None):
@@ -264,11 +280,12 @@ def test_baneling_bursts_with_area_damage_and_dead_units_do_nothing():
 
 
 def test_shields_absorb_then_regenerate_and_medivac_heals():
-    # stalker hits a zealot: 13 - 1 armor = 12 off the shield, health untouched.
+    # stalker hits a zealot: 13 off the shield (armor does not apply to shields), health
+    # untouched.
     units = _units("protoss", ["stalker", "zealot", "zealot"], [[10, 10], [15, 10], [25, 25]],
                    shield=[80, 50, 0], since=[0, 0, U.SHIELD_REGEN_DELAY])
     new, _, _ = _engine_step("protoss", units, [6, 1, 1], 1, 2)
-    np.testing.assert_allclose(np.asarray(new.shield)[1], 50 - 12, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new.shield)[1], 50 - 13, rtol=1e-6)
     assert float(new.health[1]) == 100
     np.testing.assert_allclose(float(new.shield[2]), U.SHIELD_REGEN_PER_SECOND * U.STEP_SECONDS,
                                rtol=1e-5)

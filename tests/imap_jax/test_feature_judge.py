@@ -21,7 +21,8 @@ def episode(ally_health=(1.0, 1.0, 1.0), enemy_health=(0.0, 0.0, 0.0, 0.0),
     f = np.concatenate([
         np.zeros(N_ALLIES), ally_health, ally_shield,
         np.ones(N_ENEMIES), enemy_health, enemy_shield,
-        [(ally_health == 0).sum(), enemy_deaths, steps, won],
+        [(ally_health == 0).sum(), enemy_deaths, steps, float((ally_health == 0).all()) * (1 - won),
+         won],
     ]).astype(np.float32)
     assert f.shape == (combat_features.num_features(N_ALLIES, N_ENEMIES),)
     unpacked = combat_features.unpack(f, N_ALLIES, N_ENEMIES)

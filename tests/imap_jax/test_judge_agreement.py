@@ -40,10 +40,11 @@ def test_synthetic_features_are_consistent():
     assert feats.shape == (200, combat_features.num_features(5, 6))
     np.testing.assert_array_equal(f["ally_deaths"], (f["ally_health"] == 0).sum(-1))
     np.testing.assert_array_equal(f["enemy_deaths"], (f["enemy_health"] == 0).sum(-1))
-    np.testing.assert_array_equal(f["won"], f["enemy_deaths"] == 6)
+    np.testing.assert_array_equal(f["won"], (f["enemy_deaths"] == 6) & (f["ally_deaths"] < 5))
+    np.testing.assert_array_equal(f["lost"], (f["ally_deaths"] == 5) & (f["enemy_deaths"] < 6))
     assert np.all(f["ally_shield"] <= f["ally_health"]) and np.all(f["steps"] <= 120)
     assert 0 < f["won"].mean() < 1  # both outcomes occur
-    np.testing.assert_array_equal(ja.sparse_returns(feats), np.where(f["won"] > 0, 1.0, -1.0))
+    np.testing.assert_array_equal(ja.sparse_returns(feats), f["won"] - f["lost"])
 
 
 def test_sample_pairs_are_distinct():
@@ -57,11 +58,18 @@ def test_rule_never_contradicts_features_on_synthetic_episodes(capsys):
     labels = ja.main(["--source", "synthetic", "--env", "zerg_5_vs_5", "--judges",
                       "rule,features", "--episodes", "64", "--pairs", "300"])
     rule, feats = ja.outcomes(labels["rule"]), ja.outcomes(labels["features"])
-    decisive = rule != 1
-    # a won episode always scores above a lost one (the win weight dominates)
-    assert decisive.any() and np.all(rule[decisive] == feats[decisive])
+    # The same episodes and pairs as `main` draws them (seed 0).
+    rng = np.random.default_rng(0)
+    episodes = ja.synthetic_features(rng, 5, 5, 64, 200, shields=False)
+    a, b = ja.sample_pairs(64, 300, rng)
+    ra, rb = ja.sparse_returns(episodes[a]), ja.sparse_returns(episodes[b])
+    # a won episode always scores above one not won (the win weight dominates); the rule also
+    # ranks a draw or time-out (0) above a loss (-1), where features may judge otherwise
+    with_win = (ra != rb) & (np.maximum(ra, rb) == 1.0)
+    assert with_win.any() and np.all(rule[with_win] == feats[with_win])
+    assert np.all(rule[with_win] != 1)
     out = capsys.readouterr().out
-    assert "rule vs features: decisive agreement 100.0%" in out
+    assert "rule vs features: decisive agreement" in out
 
 
 def test_features_vs_llm_end_to_end_with_a_fake_server(capsys):

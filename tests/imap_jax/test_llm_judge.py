@@ -29,7 +29,8 @@ def episode(ally_health, enemy_health, steps=40, ally_types=(0, 1), enemy_types=
     won = float((enemy_health == 0).all())
     return np.concatenate([
         ally_types, ally_health, shields, enemy_types, enemy_health, (0.0, 0.0),
-        [(ally_health == 0).sum(), (enemy_health == 0).sum(), steps, won]]).astype(np.float32)
+        [(ally_health == 0).sum(), (enemy_health == 0).sum(), steps,
+         float((ally_health == 0).all()) * (1 - won), won]]).astype(np.float32)
 
 
 GOOD = episode((0.9, 0.8), (0.0, 0.0), steps=30)
@@ -41,7 +42,7 @@ def batch(*pairs):
     """`(features_a [P, F], features_b [P, F], returns_a [P], returns_b [P])`, sparse returns."""
     fa = np.stack([a for a, _ in pairs])
     fb = np.stack([b for _, b in pairs])
-    ret = lambda f: np.where(f[:, -1] > 0, 1.0, -1.0)  # noqa: E731  won -> +1, else -1
+    ret = combat_features.sparse_return  # won +1, lost -1, else 0
     return fa, fb, ret(fa), ret(fb)
 
 
@@ -326,7 +327,7 @@ def test_registered_as_judge_llm(monkeypatch, tmp_path):
     judge = preferences.get_judge("llm", env, config)
     assert judge.host
     p, valid = judge.fn(*batch((GOOD, BAD), (MEH, BAD)))
-    # server down: rule labels; equal returns (both lost) are dropped with TIES=drop
+    # server down: rule labels; equal returns (both undecided) are dropped with TIES=drop
     np.testing.assert_array_equal(p, [1.0, 0.5])
     np.testing.assert_array_equal(valid, [True, False])
     assert judge.fn.model == "qwen3-test" and judge.fn.last_stats["fallbacks"] == 2

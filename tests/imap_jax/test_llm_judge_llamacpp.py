@@ -20,6 +20,7 @@ def episode(ally_health, enemy_health, steps):
     return np.concatenate([
         (0, 1), ally_health, (0, 0), (0, 1), enemy_health, (0, 0),
         [(ally_health == 0).sum(), (enemy_health == 0).sum(), steps,
+         float((ally_health == 0).all() and not (enemy_health == 0).all()),
          float((enemy_health == 0).all())]]).astype(np.float32)
 
 
