@@ -78,8 +78,9 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                "Preference judges on the 5v5 scenarios: rule vs features vs llm (win rate %)"),
 )}
 
-# Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds).
-FULL = {"continuous": (), "combat": ()}
+# Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds;
+# the SMACv2 agents are GRU(128) + 2 FC, hence ACTOR=gru for the combat grid).
+FULL = {"continuous": (), "combat": ("ACTOR=gru",)}
 FULL_SEEDS, FULL_EVAL_EPISODES, FULL_STEPS = 5, 32, 10_000_000
 REDUCED = {
     # 8 envs x 256 steps: each env finishes a 1000-step episode every ~4 iterations

@@ -19,6 +19,9 @@ def test_parse_splits_experiment_options_from_config_overrides():
 def test_budgets_follow_the_paper_for_full():
     full = run._budget_overrides("full", "halfcheetah_2x3", 5)
     assert "TOTAL_STEPS=10000000" in full and "SEEDS=5" in full
+    assert "ACTOR=gru" not in full
+    combat = run._budget_overrides("full", "zerg_10_vs_11", 5)
+    assert "ACTOR=gru" in combat and "TOTAL_STEPS=10000000" in combat
     reduced = run._budget_overrides("reduced", "protoss_5_vs_5", 2)
     assert "SEEDS=2" in reduced and any(o.startswith("TOTAL_STEPS=") for o in reduced)
 
