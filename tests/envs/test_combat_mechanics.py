@@ -305,8 +305,7 @@ def test_outcomes_draws_and_time_outs():
     # Both sides wiped out: a draw for protoss/zerg, a loss for terran (SMACv2's order).
     for race, lost in (("protoss", False), ("terran", True)):
         e = envs.make(f"{race}_5_vs_5")
-        dead = e.reset(jax.random.PRNGKey(0)).internal.units
-        dead = dead.replace(health=jnp.zeros(10))
+        dead = make_units(race, [e.unit_type_names[0]] * 10, FAR * 10, health=np.zeros(10))
         won, is_lost, term = e.outcome(dead)
         assert (bool(won), bool(is_lost), bool(term)) == (False, lost, True)
 
