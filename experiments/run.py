@@ -86,7 +86,7 @@ REDUCED = {
     # 8 envs x 256 steps: each env finishes a 1000-step episode every ~4 iterations
     "continuous": ("TOTAL_STEPS=40960", "NUM_ENVS=8", "ROLLOUT_LEN=256", "EPOCHS=5", "CHUNK_ITERS=5",
                    "CKPT_EVERY=20"),
-    # 16 envs x 64 steps of <= 100-step battles
+    # 16 envs x 64 steps of <= 200-step battles (AI battles end in 20-60 steps)
     "combat": ("TOTAL_STEPS=20480", "NUM_ENVS=16", "ROLLOUT_LEN=64", "EPOCHS=5", "CHUNK_ITERS=5",
                "CKPT_EVERY=20"),
 }
