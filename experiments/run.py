@@ -79,20 +79,21 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                "Preference judges on the 5v5 scenarios: rule vs features vs llm (win rate %)"),
 )}
 
-# Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds).
-FULL = {"continuous": (), "combat": ()}
+# Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds;
+# the SMACv2 agents are GRU(128) + 2 FC, hence ACTOR=gru for the combat grid).
+FULL = {"continuous": (), "combat": ("ACTOR=gru",)}
 FULL_SEEDS, FULL_EVAL_EPISODES, FULL_STEPS = 5, 32, 10_000_000
 REDUCED = {
     # 8 envs x 256 steps: each env finishes a 1000-step episode every ~4 iterations
     "continuous": ("TOTAL_STEPS=40960", "NUM_ENVS=8", "ROLLOUT_LEN=256", "EPOCHS=5", "CHUNK_ITERS=5",
                    "CKPT_EVERY=20"),
-    # 16 envs x 64 steps of <= 100-step battles
+    # 16 envs x 64 steps of <= 200-step battles (AI battles end in 20-60 steps)
     "combat": ("TOTAL_STEPS=20480", "NUM_ENVS=16", "ROLLOUT_LEN=64", "EPOCHS=5", "CHUNK_ITERS=5",
                "CKPT_EVERY=20"),
 }
 REDUCED_SEEDS, REDUCED_EVAL_EPISODES = 2, 8
 # cpu = the paper's setting (Appendix C defaults from Config) at 1M env steps
-CPU = {"continuous": ("TOTAL_STEPS=1000000",), "combat": ("TOTAL_STEPS=1000000",)}
+CPU = {"continuous": ("TOTAL_STEPS=1000000",), "combat": ("TOTAL_STEPS=1000000", "ACTOR=gru")}
 CPU_SEEDS, CPU_EVAL_EPISODES = 3, 8
 BUDGETS = ("reduced", "cpu", "full")
 EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "restart")
