@@ -192,8 +192,14 @@ class NativePhysics:
         with lock:
             b.state[:, :self.row_size] = state
             b.state[:, self.ctrl_slice] = np.asarray(ctrl, np.float64).reshape(n, self.nu)
-            b.step(nstep=self.frame_skip)
+            try:
+                b.step(nstep=self.frame_skip)
+                failed = None
+            except mj_batch.SimulationError as err:   # MuJoCo raised in some simulations
+                failed = err.ids
             new = b.state[:, :self.row_size].copy()
+            if failed is not None:   # NaN state: the env ends those episodes as blow-ups
+                new[failed] = np.nan
             xpos = (b.bind("xpos").astype(np.float32) if self.needs_xpos
                     else np.zeros((n, 0, 3), np.float32))
         qpos = new[:, self.qpos_slice].astype(np.float32)
