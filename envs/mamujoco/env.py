@@ -17,11 +17,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs.core import EnvState, agent_ids, select_tree, unknown_name, update_episode_metrics
 from envs.mamujoco.partitions import action_slots, agent_slots, padded_index, slot_index
+from envs.mamujoco.quiet import import_mjx, model_from_xml_path
 from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY, Task
+
+mjx = import_mjx()   # without the 'Failed to import warp' lines (envs/mamujoco/quiet.py)
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 
@@ -54,7 +56,7 @@ def load_model(task: Task, physics: str) -> mujoco.MjModel:
     """The task's MuJoCo model with the solver settings of a physics preset."""
     if physics not in PHYSICS_PRESETS:
         raise unknown_name("physics preset", physics, PHYSICS_PRESETS)
-    model = mujoco.MjModel.from_xml_path(os.path.join(ASSETS, task.xml))
+    model = model_from_xml_path(os.path.join(ASSETS, task.xml))
     preset = PHYSICS_PRESETS[physics]
     if preset is not None:
         model.opt.iterations, model.opt.ls_iterations = preset
