@@ -97,3 +97,32 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, Path):
         return str(x)
     raise TypeError(f"cannot write {type(x).__name__} as JSON")
+
+
+# -- the exported actor: what `imap_jax.load_policy` reads ----------------------------------------
+
+ACTOR_FILE = "actor.msgpack"
+
+
+def save_actor(run_dir: os.PathLike, actor_params: Any, iteration: int) -> Path:
+    """Write the actor parameters of every seed (leading seed axis) to `<run_dir>/actor.msgpack`
+    atomically, with the iteration they come from; returns the path. A few hundred KB for the
+    MaMuJoCo MLP, against the whole TrainState (critic, optimisers, reward model, buffers) of a
+    checkpoint."""
+    from flax import serialization
+
+    path = Path(run_dir) / ACTOR_FILE
+    params = jax.tree_util.tree_map(np.asarray, jax.device_get(actor_params))
+    blob = serialization.msgpack_serialize({"iteration": int(iteration), "params": params})
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(blob)
+    os.replace(tmp, path)
+    return path
+
+
+def load_actor(run_dir: os.PathLike) -> Tuple[Any, int]:
+    """`-> (actor params with a leading seed axis, iteration)` from `<run_dir>/actor.msgpack`."""
+    from flax import serialization
+
+    blob = serialization.msgpack_restore((Path(run_dir) / ACTOR_FILE).read_bytes())
+    return blob["params"], int(blob["iteration"])

@@ -7,7 +7,8 @@ What it adds to the compiled training pieces of `imap_jax.train`:
 
 - Checkpoints (`imap_jax.checkpoint`, orbax): chunks end on multiples of `CKPT_EVERY` iterations
   and at the end of the run; each such boundary saves the whole carried `TrainState` of every
-  seed atomically into `<run_dir>/checkpoints/<iteration>`, keeping the newest `CKPT_KEEP`.
+  seed atomically into `<run_dir>/checkpoints/<iteration>`, keeping the newest `CKPT_KEEP`, and
+  the actor parameters alone into `<run_dir>/actor.msgpack` (what `imap_jax.load_policy` reads).
 - Resume: the newest checkpoint is restored into the state's structure, `metrics.jsonl` is cut
   back to the checkpointed iteration (lines written after it are recomputed, never duplicated)
   and appended to; TensorBoard purges events past it. 2 + 2 iterations with a restart in
@@ -34,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imap_jax import parallel
-from imap_jax.checkpoint import Checkpointer, write_json_atomic
+from imap_jax.checkpoint import Checkpointer, save_actor, write_json_atomic
 from imap_jax.config import Config
 from imap_jax.train import Runner, Trainer
 
@@ -271,6 +272,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
                 done += n
                 if done % config.ckpt_every == 0 or done == config.num_iterations:
                     ckpt.save(done, state, meta={"iteration": done, "config": config.to_dict()})
+                    save_actor(run_dir, state.params.actor, done)   # for imap_jax.load_policy
                 bar.update(n * steps_per_iter)
                 bar.set_postfix(ret=f"{curve[-1][1]:.1f}" if curve else "n/a")
                 if on_chunk is not None:

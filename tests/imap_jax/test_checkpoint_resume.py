@@ -148,3 +148,39 @@ def test_nan_update_is_rejected_in_jit_and_stops_with_the_last_good_checkpoint(t
     state, _ = ckpt.restore_latest(like)
     ckpt.close()
     assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(state.params))
+
+
+def test_load_policy_reads_the_exported_actor_and_acts_like_the_trained_state(runs):
+    """`imap_jax.load_policy`: the small actor file written at each checkpoint, deterministic
+    actions equal to the TrainState's actor, sampled ones with a key, the README's loop."""
+    import envs
+    import imap_jax
+    from imap_jax.checkpoint import ACTOR_FILE
+
+    _, straight, _, _, _, _ = runs
+    actor_file = straight / ACTOR_FILE
+    ckpt_bytes = sum(p.stat().st_size for p in (straight / "checkpoints").rglob("*") if p.is_file())
+    assert actor_file.exists() and actor_file.stat().st_size < ckpt_bytes / 4
+    _, trainer, state, _ = evaluate.load_checkpoint(straight)
+    policy = imap_jax.load_policy(straight, seed=1)
+    assert policy.iteration == ITERS and not policy.recurrent and not policy.discrete
+    actor = jax.tree_util.tree_map(lambda x: x[1], state.params.actor)
+    env = envs.make(policy.env_name, **policy.env_kwargs)
+    act, ref = jax.jit(policy), jax.jit(lambda o, a: evaluate.deterministic_action(
+        trainer.policy, actor, (), o, a, True)[1])
+    s = env.reset(jax.random.PRNGKey(3))
+    for _ in range(env.episode_length):                 # the README's example loop
+        actions = act(s.obs)
+        np.testing.assert_array_equal(actions, ref(s.obs, s.avail_actions))
+        s = jax.jit(env.step)(s, actions)
+    assert actions.shape == (env.num_agents, env.action_size)
+    sampled = jax.jit(policy)(s.obs, key=jax.random.PRNGKey(0))
+    assert sampled.shape == actions.shape and not np.allclose(sampled, act(s.obs))
+    assert np.all(np.abs(sampled) <= 1.0)
+    np.testing.assert_array_equal(sampled, jax.jit(policy)(s.obs, key=jax.random.PRNGKey(0)))
+    other = imap_jax.load_policy(straight, seed=0)
+    assert not np.allclose(other(s.obs), act(s.obs))    # seeds differ
+    with pytest.raises(ValueError, match="holds 2 seed"):
+        imap_jax.load_policy(straight, seed=2)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        imap_jax.load_policy(straight / "nope")

@@ -179,6 +179,32 @@ def test_gru_greedy_evaluation_carries_the_hidden_state(toy_trained):
     assert scores["return"].shape == (1, 3) and np.all(np.isfinite(scores["return"]))
 
 
+def test_gru_loaded_policy_carries_the_hidden_state_like_the_trained_actor(toy_trained, tmp_path):
+    """`imap_jax.load_policy` of a GRU run: `(carry, actions)` step by step from
+    `initial_carry()`, equal to the greedy step of the trained state's actor over an episode."""
+    import imap_jax
+    from imap_jax.checkpoint import save_actor, write_json_atomic
+
+    trainer, _, state, _ = toy_trained
+    write_json_atomic(tmp_path / "config.json", trainer.config.to_dict())
+    save_actor(tmp_path, jax.tree_util.tree_map(lambda x: x[None], state.params.actor), 3)
+    policy = imap_jax.load_policy(tmp_path)
+    assert policy.recurrent and policy.initial_carry().shape == (trainer.env.num_agents, GRU)
+    act = jax.jit(policy)
+    ref = jax.jit(lambda c, o, a, f: evaluate.deterministic_action(trainer.policy, state.params.actor, c, o, a, f))
+    s = trainer.env.reset(jax.random.PRNGKey(2))
+    carry, ref_carry = policy.initial_carry(), jnp.zeros((trainer.env.num_agents, GRU))
+    for t in range(EP_LEN):
+        carry, actions = act(s.obs, s.avail_actions, carry=carry)
+        ref_carry, expected = ref(ref_carry, s.obs, s.avail_actions, t == 0)
+        np.testing.assert_array_equal(actions, expected)
+        np.testing.assert_allclose(carry, ref_carry, atol=EXACT)
+        s = trainer.env.step(s, actions)
+    assert np.abs(np.asarray(carry)).max() > 0
+    with pytest.raises(TypeError, match="initial_carry"):
+        policy(s.obs, s.avail_actions)
+
+
 def test_gru_training_iterations_on_combat():
     trainer = Trainer(parse_overrides(
         ["ENV=protoss_5_vs_5", "ALGO=sparse_mappo", "NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8",

@@ -86,7 +86,7 @@ def test_variants_choose_the_env_reward_and_streams():
     assert dense.judge is None and not sparse.source.uses_preferences
 
 
-def test_halfcheetah_vmapped_seeds():
+def test_halfcheetah_vmapped_seeds(tmp_path):
     cfg = parse_overrides(["ENV=halfcheetah_2x3", "ALGO=imap", "SEEDS=2", "NUM_ENVS=2", "ROLLOUT_LEN=16",
                            "MINIBATCH_SIZE=16", "EPOCHS=1", "HIDDEN=16", "RM_HIDDEN=16", "RM_STEPS=1",
                            "RM_PAIRS=2", "ENV_EPISODE_LENGTH=16", "TOTAL_STEPS=64"])
@@ -101,6 +101,7 @@ def test_halfcheetah_vmapped_seeds():
     assert (metrics["rm/valid_pairs"][:, 1] > 0).all()
     assert metrics["adv/prop42_gap"].max() < 1e-2
     assert not np.allclose(metrics["train/episode_return"][0], metrics["train/episode_return"][1])
+    _check_loaded_mamujoco_policy(cfg, state, tmp_path)
 
 
 def test_cli_train_imap_hyper_mixer_per_agent_params_on_toy_discrete(tmp_path, capsys):
@@ -118,5 +119,44 @@ def test_cli_train_imap_hyper_mixer_per_agent_params_on_toy_discrete(tmp_path, c
     trainer = Trainer(parse_overrides(args[1:]))
     shapes = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     assert jax.tree_util.tree_leaves(shapes.params.actor)[0].shape[0] == 2
+    _check_loaded_discrete_policy(run_dir)
     assert cli.main(["train", "MINIBATCH_SIZE=7"]) == 2
     assert "does not divide" in capsys.readouterr().err
+
+
+def _check_loaded_discrete_policy(run_dir):
+    """`imap_jax.load_policy` on a discrete run with per-agent actors: the argmax over available
+    actions of the checkpointed TrainState's actor, and it refuses to act without the mask."""
+    import imap_jax
+    from imap_jax import evaluate
+
+    _, trainer, state, _ = evaluate.load_checkpoint(run_dir)
+    actor = jax.tree_util.tree_map(lambda x: x[0], state.params.actor)
+    policy = imap_jax.load_policy(run_dir)
+    assert policy.discrete and policy.iteration == 3
+    s = jax.vmap(trainer.env.reset)(jax.random.split(jax.random.PRNGKey(1), 6))
+    act = jax.jit(jax.vmap(policy))
+    ref = jax.vmap(lambda o, a: evaluate.deterministic_action(trainer.policy, actor, (), o, a, True)[1])
+    np.testing.assert_array_equal(act(s.obs, s.avail_actions), ref(s.obs, s.avail_actions))
+    with pytest.raises(TypeError, match="avail_actions"):
+        policy(s.obs[0])
+
+
+def _check_loaded_mamujoco_policy(cfg, state, run_dir):
+    """The exported actor of a trained halfcheetah state, loaded back: the same deterministic
+    actions as the TrainState's actor (mean clipped to [-1, 1])."""
+    import envs
+    import imap_jax
+    from imap_jax import evaluate
+    from imap_jax.checkpoint import save_actor, write_json_atomic
+
+    write_json_atomic(run_dir / "config.json", cfg.to_dict())
+    save_actor(run_dir, state.params.actor, 4)
+    policy = imap_jax.load_policy(run_dir, seed=1)
+    trainer = Trainer(cfg)
+    actor = jax.tree_util.tree_map(lambda x: x[1], state.params.actor)
+    env = envs.make(policy.env_name, **policy.env_kwargs)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    mean = trainer.policy.mode_step(actor, (), s.obs, s.avail_actions, True)[1]
+    np.testing.assert_array_equal(jax.jit(policy)(s.obs), np.clip(mean, -1.0, 1.0))
+    assert policy(s.obs).shape == (2, 3)
