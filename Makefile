@@ -1,6 +1,7 @@
 # imap-jax. Every target builds .venv from the pinned requirements when it is missing or stale.
 #   make train ENV=halfcheetah            train IMAP on sparse rewards with built-in defaults
 #   make test                             the test suite
+#   make eval RUN=runs/<dir> VIDEO=cheetah.gif   scores and a video of the deterministic policy
 # Command-line variables (ENV=..., ALGO=..., SEEDS=..., any Config field) are passed on to the
 # CLI as KEY=value overrides.
 

@@ -8,14 +8,20 @@ or the argmax over available actions; a recurrent actor (ACTOR=gru) carries its 
 through the episode, from zeros at the first step. Each seed of the checkpoint plays `EPISODES`
 episodes in parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
 reward the agents were trained on) and, where the env reports it (the combat grid), `won`.
-Prints per-seed and overall mean return and win rate. For combat scenarios it also renders one
-episode of seed 0 to `<run dir>/episode.gif` (or `RENDER=<path.gif>`) with the drawing of
-`envs.combat.render`.
+Prints per-seed and overall mean return and win rate.
+
+Videos (`VIDEO=<file.gif|file.mp4>`): one deterministic episode of seed 0. MaMuJoCo tasks are
+rendered off screen with `mujoco.Renderer` (`envs.mamujoco.render`: the tracking camera, the
+episode's return written on the frames, `VIDEO_SIZE=320x240`); `MUJOCO_GL=egl` is used on Linux
+unless set. Combat scenarios are drawn with `envs.combat.render`, and are rendered to
+`<run dir>/episode.gif` even without `VIDEO=` (`RENDER=` is the older name of the key).
 """
 from __future__ import annotations
 
 import importlib
 import json
+import os
+import platform
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
@@ -30,7 +36,12 @@ from imap_jax.rollout import ACTION_BOUND
 DEFAULT_EPISODES = 10
 WON_KEY = "won"
 RENDER_MODULE = "envs.combat.render"
-USAGE = "usage: python -m imap_jax eval RUN=<run dir> [EPISODES=10] [SEED=0] [STEP=<iteration>] [RENDER=<file>]"
+COMBAT_FRAME_MS = 120
+USAGE = ("usage: python -m imap_jax eval RUN=<run dir> [EPISODES=10] [SEED=0] [STEP=<iteration>] "
+         "[VIDEO=<file.gif|.mp4>] [VIDEO_SIZE=320x240]")
+KEYS = ("run", "episodes", "seed", "step", "render", "video", "video_size")
+DEFAULT_VIDEO_SIZE = (320, 240)
+VIDEO_SUFFIXES = (".gif", ".mp4")
 
 
 def deterministic_action(policy, actor_params, carry, obs, avail, first):
@@ -135,7 +146,6 @@ def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from PIL import Image
 
     env, policy = trainer.env, trainer.policy
 
@@ -162,12 +172,75 @@ def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional
         render.draw(ax, env, f)
         render.legend(ax, env)
         fig.tight_layout()
-        images.append(Image.fromarray(render.to_image(fig)))
+        images.append(render.to_image(fig))
         plt.close(fig)
     path = Path(path)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=120, loop=0)
+    from envs.mamujoco.render import write_video   # .gif (Pillow) or .mp4 (imageio-ffmpeg)
+
+    write_video(path, images, fps=1000.0 / COMBAT_FRAME_MS)
     outcome = "won" if frames[-1]["won"] else "not won"
     return f"rendered {len(frames) - 1} steps ({outcome}) to {path}"
+
+
+def play_episode(env, policy, actor_params, key):
+    """One deterministic episode of one env in one scan of `env.episode_length` steps:
+    `-> {"qpos": [T, nq], "qvel": [T, nv], "done": [T], "return": [T]}`; row t holds the
+    physical state before step t and whether step t ended the episode (with its return)."""
+
+    def step(carry, _):
+        state, actor_carry, first = carry
+        actor_carry, action = deterministic_action(policy, actor_params, actor_carry, state.obs,
+                                                   state.avail_actions, first)
+        nxt = env.step(state, action)
+        row = {"qpos": state.internal.qpos, "qvel": state.internal.qvel, "done": nxt.done,
+               "return": nxt.metrics["episode_return"]}
+        return (nxt, actor_carry, jnp.asarray(False)), row
+
+    init = (env.reset(key), jax.tree_util.tree_map(lambda x: x[0], policy.initial_carry(1)),
+            jnp.asarray(True))
+    _, rows = jax.lax.scan(step, init, None, length=env.episode_length)
+    return rows
+
+
+def render_mujoco_episode(trainer, actor_params, path: Path, seed: int = 0,
+                          size=DEFAULT_VIDEO_SIZE) -> str:
+    """Render one deterministic MaMuJoCo episode to `path` (.gif / .mp4); returns what was
+    written. Raises `envs.mamujoco.render.NoGLError` where no OpenGL context can be made."""
+    from envs.mamujoco import render
+
+    env = trainer.env
+    rows = jax.device_get(jax.jit(lambda k: play_episode(env, trainer.policy, actor_params, k))(
+        jax.random.PRNGKey(seed)))
+    done = np.nonzero(rows["done"])[0]
+    steps = int(done[0]) + 1 if len(done) else env.episode_length
+    episode_return = float(rows["return"][steps - 1])
+    stride = render.frame_stride(env)
+    frames = render.render_frames(env, rows["qpos"][:steps:stride], rows["qvel"][:steps:stride], *size)
+    frames = render.caption(frames, f"{env.name} {trainer.config.algo}  return {episode_return:.1f}")
+    render.write_video(path, frames, render.frames_per_second(env))
+    return (f"rendered {steps} steps ({len(frames)} frames at {render.frames_per_second(env):.0f} fps, "
+            f"return {episode_return:.1f}) to {path}")
+
+
+def _video_size(text: str):
+    try:
+        width, height = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"VIDEO_SIZE={text} is not WIDTHxHEIGHT, e.g. VIDEO_SIZE=320x240.") from None
+    if width < 16 or height < 16:
+        raise ValueError(f"VIDEO_SIZE={text} is too small; give at least 16x16.")
+    return width, height
+
+
+def render_video(trainer, actor_params, path: Path, seed: int = 0, size=DEFAULT_VIDEO_SIZE) -> str:
+    """`VIDEO=`: render one episode of any env family that has a renderer; a sentence back."""
+    if Path(path).suffix.lower() not in VIDEO_SUFFIXES:
+        raise ValueError(f"VIDEO={path} must end in .gif or .mp4.")
+    if trainer.config.family == "combat":
+        return render_episode(trainer, actor_params, path, seed)
+    if not hasattr(trainer.env, "model"):
+        return f"no video: {trainer.config.env} has no renderer (MaMuJoCo tasks and combat scenarios do)."
+    return render_mujoco_episode(trainer, actor_params, path, seed, size)
 
 
 def _parse(args: List[str]) -> Dict[str, str]:
@@ -177,11 +250,13 @@ def _parse(args: List[str]) -> Dict[str, str]:
             raise ValueError(f"argument {arg!r} is not KEY=value. {USAGE}")
         key, value = arg.split("=", 1)
         out[key.strip().lower()] = value.strip()
-    unknown = set(out) - {"run", "episodes", "seed", "step", "render"}
+    unknown = set(out) - set(KEYS)
     if unknown:
         raise ValueError(f"unknown key(s) {', '.join(sorted(k.upper() for k in unknown))}. {USAGE}")
     if "run" not in out:
         raise ValueError(f"RUN=<run dir> is required. {USAGE}")
+    if "render" in out:   # the older name of VIDEO
+        out.setdefault("video", out.pop("render"))
     return out
 
 
@@ -190,6 +265,11 @@ def main(args: List[str]) -> int:
 
     try:
         opts = _parse(args)
+        if "video" in opts and platform.system() == "Linux":
+            os.environ.setdefault("MUJOCO_GL", "egl")   # read at `import mujoco`: before the env
+        size = _video_size(opts["video_size"]) if "video_size" in opts else DEFAULT_VIDEO_SIZE
+        if "video" in opts and Path(opts["video"]).suffix.lower() not in VIDEO_SUFFIXES:
+            raise ValueError(f"VIDEO={opts['video']} must end in .gif or .mp4.")
         run_dir = Path(opts["run"])
         episodes = int(float(opts.get("episodes", DEFAULT_EPISODES)))
         if episodes < 1:
@@ -203,8 +283,16 @@ def main(args: List[str]) -> int:
     result = {"run": str(run_dir), "env": config.env, "algo": config.algo, "iteration": step,
               "episodes_per_seed": episodes, **summarize(scores)}
     first_actor = jax.tree_util.tree_map(lambda x: x[0], state.params.actor)
-    message = render_episode(trainer, first_actor, Path(opts.get("render", run_dir / "episode.gif")))
-    if message:
-        result["render"] = message
+    if "video" in opts:
+        from envs.mamujoco.render import NoGLError
+
+        try:
+            result["video"] = render_video(trainer, first_actor, Path(opts["video"]), 0, size)
+        except (NoGLError, ValueError) as err:
+            print(json.dumps(result, indent=2))
+            print(f"error: no video written: {err}", file=sys.stderr)
+            return 2
+    elif config.family == "combat":
+        result["video"] = render_episode(trainer, first_actor, run_dir / "episode.gif")
     print(json.dumps(result, indent=2))
     return 0

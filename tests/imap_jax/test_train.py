@@ -160,3 +160,22 @@ def _check_loaded_mamujoco_policy(cfg, state, run_dir):
     mean = trainer.policy.mode_step(actor, (), s.obs, s.avail_actions, True)[1]
     np.testing.assert_array_equal(jax.jit(policy)(s.obs), np.clip(mean, -1.0, 1.0))
     assert policy(s.obs).shape == (2, 3)
+    _check_video(trainer, actor, run_dir / "cheetah.gif")
+
+
+def _check_video(trainer, actor, path):
+    """`make eval VIDEO=`'s MaMuJoCo path: the deterministic episode's qpos/qvel from
+    `state.internal`, rendered off screen (skipped only without an OpenGL context)."""
+    from PIL import Image, ImageSequence
+
+    from envs.mamujoco.render import NoGLError
+    from imap_jax import evaluate
+
+    try:
+        message = evaluate.render_mujoco_episode(trainer, actor, path, size=(64, 48))
+    except NoGLError as err:
+        pytest.skip(f"policy checked; no video: {err}")
+    frames = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(path))]
+    assert "rendered 16 steps (16 frames at 20 fps, return" in message
+    assert len(frames) == 16 and frames[0].shape == (48, 64, 3)
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 1.0
