@@ -9,7 +9,9 @@ Input: a results file (JSON) written by the experiment scripts:
 Output (next to it, or in `--out`): `table.md` (mean +- std per algorithm and task, as in the
 paper's tables, and beside it the interquartile mean with a 95% stratified bootstrap confidence
 interval from `rliable`), `curves.png` (learning curves, mean and std band over seeds, one panel
-per task) and `boxes.png` (final scores per algorithm, one panel per task).
+per task), `boxes.png` (final scores per algorithm, one panel per task) and `marl_eval.json`
+(the raw-data layout of instadeepai/marl-eval: env -> task -> algorithm -> seed_<s> -> step_<k>
+with per-episode returns, win rates in %, and the absolute metrics; `marl_eval_json`).
 
     python -m experiments.report runs/mamujoco_table/results.json
 """
@@ -147,8 +149,72 @@ def plot_boxes(runs: Sequence[Run], out: Path, ylabel: str = "final score") -> P
     return out
 
 
+# -- marl-eval (instadeepai/marl-eval) ------------------------------------------------------------
+
+MARL_EVAL_FILE = "marl_eval.json"
+MARL_EVAL_ENVS = {"envs.mamujoco": "mamujoco", "envs.combat": "combat_grid", "envs.toy": "toy"}
+RETURN_METRIC, WIN_RATE_METRIC = "episode_return", "win_rate"
+ABSOLUTE = "absolute_metrics"
+
+
+def _marl_eval_env(task: str) -> str:
+    import envs
+
+    try:
+        return MARL_EVAL_ENVS.get(envs.family_of(task), "other")
+    except envs.UnknownNameError:
+        return "other"
+
+
+def _win_rate(won: Sequence[float]) -> List[float]:
+    return [100.0 * float(np.mean(won))]
+
+
+def _marl_eval_run(run: Run, combat: bool) -> Dict[str, Dict[str, object]]:
+    """One run's `step_<k>` entries (step_count and metrics) and, last, `absolute_metrics`.
+
+    With per-episode scores (`eval_returns`, `eval_won`, `absolute_*`, written by experiments/run.py)
+    the lists hold every evaluation episode's return and the win rate in % (one element, as
+    marl-eval asks for a rate); older results only have the per-seed mean `curve` / `final`,
+    which become one-element lists of the return (MaMuJoCo) or win rate (combat)."""
+    steps = [int(x) for x in run.get("steps", [])]
+    out: Dict[str, Dict[str, object]] = {}
+    if "eval_returns" in run:
+        for k, step in enumerate(steps):
+            entry: Dict[str, object] = {"step_count": step,
+                                        RETURN_METRIC: [float(x) for x in run["eval_returns"][k]]}
+            if "eval_won" in run:
+                entry[WIN_RATE_METRIC] = _win_rate(run["eval_won"][k])
+            out[f"step_{k}"] = entry
+        absolute: Dict[str, object] = {RETURN_METRIC: [float(x) for x in run["absolute_returns"]]}
+        if "absolute_won" in run:
+            absolute[WIN_RATE_METRIC] = _win_rate(run["absolute_won"])
+    else:
+        metric = WIN_RATE_METRIC if combat else RETURN_METRIC
+        for k, (step, value) in enumerate(zip(steps, run.get("curve", []))):
+            out[f"step_{k}"] = {"step_count": step, metric: [float(value)]}
+        absolute = {metric: [float(run["final"])]}
+    out[ABSOLUTE] = absolute
+    return out
+
+
+def marl_eval_json(runs: Sequence[Run]) -> Dict[str, Dict[str, Dict[str, Dict[str, object]]]]:
+    """The raw-data layout of instadeepai/marl-eval: environment -> task -> algorithm ->
+    `seed_<s>` -> `step_<k>` {step_count, metric: [values]} ..., then `absolute_metrics`.
+    Names are lower case (marl-eval lower-cases them). Pass `metrics_to_normalize=["episode_return"]`
+    to its `data_process_pipeline`."""
+    out: Dict[str, Dict[str, Dict[str, Dict[str, object]]]] = {}
+    for run in sorted(runs, key=lambda r: (str(r["env"]), str(r["algo"]), int(r["seed"]))):
+        task, algo = str(run["env"]).lower(), str(run["algo"]).lower()
+        env = _marl_eval_env(task)
+        runs_of = out.setdefault(env, {}).setdefault(task, {}).setdefault(algo, {})
+        runs_of[f"seed_{int(run['seed'])}"] = _marl_eval_run(run, env == "combat_grid")
+    return out
+
+
 def write_report(results_path: Path, out_dir: Path | None = None, reps: int = 2000) -> Dict[str, Path]:
-    """Write table.md, curves.png and boxes.png for one results file; return their paths."""
+    """Write table.md, curves.png, boxes.png and marl_eval.json for one results file; return
+    their paths."""
     results = load(results_path)
     runs = results["runs"]
     out_dir = Path(out_dir or Path(results_path).parent)
@@ -159,10 +225,13 @@ def write_report(results_path: Path, out_dir: Path | None = None, reps: int = 20
             header.append(f"- {key}: {json.dumps(results[key]) if isinstance(results[key], dict) else results[key]}")
     table = out_dir / "table.md"
     table.write_text("\n".join(header) + "\n\n" + markdown_table(runs, reps=reps))
+    marl_eval = out_dir / MARL_EVAL_FILE
+    marl_eval.write_text(json.dumps(marl_eval_json(runs), indent=1))
     return {
         "table": table,
         "curves": plot_curves(runs, out_dir / "curves.png"),
         "boxes": plot_boxes(runs, out_dir / "boxes.png"),
+        "marl_eval": marl_eval,
     }
 
 

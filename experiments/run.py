@@ -12,9 +12,11 @@ checkpoints, NaN stop, metrics.jsonl, TensorBoard), each in its own run director
 `<OUT>/<name>_<budget>/runs/`. After every chunk of iterations the current policy of every
 seed is scored by the deterministic policy (`imap_jax.evaluate`) on `EVAL_EPISODES` episodes:
 that is the learning curve, and its last point is the final score (MaMuJoCo: total episode
-reward; combat: win rate in %). After each (task, entry) `results.json` is rewritten and
-`experiments/report.py` makes `table.md` (mean +- std, rliable IQM with 95% CI, the paper's
-numbers beside), `curves.png` and `boxes.png`. Entries already in results.json are skipped, so a
+reward; combat: win rate in %). After training, each seed's best policy (by those scores) plays
+10x `EVAL_EPISODES` episodes: marl-eval's absolute metric. After each (task, entry)
+`results.json` is rewritten and `experiments/report.py` makes `table.md` (mean +- std, rliable
+IQM with 95% CI, the paper's numbers beside), `curves.png`, `boxes.png` and `marl_eval.json`
+(the layout of instadeepai/marl-eval, to compare with Mava and BenchMARL using its tools). Entries already in results.json are skipped, so a
 killed experiment continues where it stopped (`RESTART=true` starts over).
 
 Budgets: `full` is the paper's (10M env steps, 5 seeds, Appendix C hyperparameters); `reduced`
@@ -90,6 +92,7 @@ REDUCED = {
                "CKPT_EVERY=20"),
 }
 REDUCED_SEEDS, REDUCED_EVAL_EPISODES = 2, 8
+ABSOLUTE_FACTOR = 10   # marl-eval's absolute metric: the best policy on 10x the evaluation episodes
 EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "restart")
 
 
@@ -150,11 +153,15 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
     eval_keys = jax.random.split(jax.random.PRNGKey(config.seed + 1), config.seeds)
     steps: List[int] = []
     curve: List[np.ndarray] = []
+    episodes: List[Dict[str, np.ndarray]] = []   # per chunk: {"return": [S, E], "won": [S, E]}
+    best: Dict[str, object] = {}                 # each seed's best actor so far (marl-eval's absolute metric)
 
     def on_chunk(state, iteration):
         scores = jax.device_get(evaluator(state.params.actor, eval_keys))
         steps.append(iteration * config.batch_size)
         curve.append(score_of(scores, config.family))
+        episodes.append(scores)
+        keep_best(best, jax.device_get(state.params.actor), curve[-1])
 
     resume = (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir())
     if resume:
@@ -171,6 +178,10 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
         _, _, state, iteration = load_checkpoint(run_dir)
         on_chunk(state, iteration)
     curves = np.stack(curve, axis=1)
+    absolute_evaluator = jax.jit(jax.vmap(make_evaluator(trainer.env, trainer.policy,
+                                                         ABSOLUTE_FACTOR * eval_episodes)))
+    absolute = jax.device_get(absolute_evaluator(best["actor"], jax.random.split(
+        jax.random.PRNGKey(config.seed + 2), config.seeds)))
     out = []
     for s in range(config.seeds):
         out.append({
@@ -181,8 +192,37 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
             "train_return": [None if np.isnan(x) else float(x) for x in train_curve[s]],
             "wall_s": summary["wall_s"], "env_steps_per_s": summary["env_steps_per_s"],
             "run_dir": str(run_dir),
+            **episode_fields(episodes, absolute, s),
         })
     return out
+
+
+def keep_best(best: Dict[str, object], actor, score: np.ndarray) -> None:
+    """Keep, per seed, the actor parameters (host arrays, leading seed axis) of its best score."""
+    if not best:
+        best["actor"], best["score"] = actor, np.asarray(score, np.float64)
+        return
+    better = np.asarray(score) > best["score"]
+    best["actor"] = jax.tree_util.tree_map(
+        lambda new, old: np.where(better.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old),
+        actor, best["actor"])
+    best["score"] = np.where(better, score, best["score"])
+
+
+def episode_fields(episodes: Sequence[Dict[str, np.ndarray]], absolute: Dict[str, np.ndarray],
+                   s: int) -> Dict[str, object]:
+    """Seed `s`'s per-episode evaluation scores for the marl-eval file (`report.marl_eval_json`):
+    `eval_returns [K][E]` (and `eval_won [K][E]` on combat) at every evaluation, and
+    `absolute_returns` / `absolute_won` `[10 E]` of the seed's best policy."""
+    from imap_jax.evaluate import WON_KEY
+
+    fields: Dict[str, object] = {
+        "eval_returns": [[float(x) for x in e["return"][s]] for e in episodes],
+        "absolute_returns": [float(x) for x in absolute["return"][s]]}
+    if WON_KEY in absolute:
+        fields["eval_won"] = [[float(x) for x in e[WON_KEY][s]] for e in episodes]
+        fields["absolute_won"] = [float(x) for x in absolute[WON_KEY][s]]
+    return fields
 
 
 def paper_table(runs: Sequence[Dict[str, object]]) -> str:

@@ -49,3 +49,51 @@ def test_load_rejects_incomplete_runs(tmp_path):
     path.write_text(json.dumps({"runs": [{"env": "x", "algo": "y"}]}))
     with pytest.raises(ValueError, match="lacks"):
         report.load(path)
+
+
+def _check_marl_eval_layout(data):
+    """What marl-eval's data_process_pipeline / create_matrices_for_rliable read: every run
+    holds the same step_<k> keys in order with an int step_count and lists of numbers, and
+    ends with absolute_metrics (no step_count)."""
+    for env, tasks in data.items():
+        step_keys = None
+        for task, algos in tasks.items():
+            for algo, runs in algos.items():
+                assert env == env.lower() and task == task.lower() and algo == algo.lower()
+                for run_name, steps in runs.items():
+                    keys = list(steps)
+                    assert keys[-1] == report.ABSOLUTE and "step_count" not in steps[report.ABSOLUTE]
+                    assert keys[:-1] == [f"step_{k}" for k in range(len(keys) - 1)]
+                    step_keys = step_keys or keys
+                    assert keys == step_keys                       # same logging steps everywhere
+                    counts = [steps[k]["step_count"] for k in keys[:-1]]
+                    assert all(isinstance(c, int) for c in counts) and counts == sorted(counts)
+                    for metrics in steps.values():
+                        for name, values in metrics.items():
+                            if name != "step_count":
+                                assert isinstance(values, list) and all(isinstance(v, float) for v in values)
+
+
+def test_marl_eval_layout_with_per_episode_scores_and_from_older_results(tmp_path):
+    runs = [{"env": "halfcheetah_2x3", "algo": "imap", "seed": s, "final": 2.0, "steps": [64, 128],
+             "curve": [1.0, 2.0], "eval_returns": [[0.0, 2.0], [1.0, 3.0]], "absolute_returns": [2.5] * 20}
+            for s in (1, 0)]
+    runs += [{"env": "protoss_5_vs_5", "algo": "IMAP", "seed": 0, "final": 50.0, "steps": [64, 128],
+              "curve": [25.0, 50.0], "eval_returns": [[1.0, 2.0], [3.0, 4.0]],
+              "eval_won": [[0.0, 1.0], [1.0, 1.0]], "absolute_returns": [4.0] * 20,
+              "absolute_won": [1.0] * 15 + [0.0] * 5}]
+    runs += [{"env": "swimmer_2x1", "algo": "imap", "seed": 0, "final": 7.0, "steps": [64, 128],
+              "curve": [6.0, 7.0]}]        # an older results file: no per-episode scores
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"experiment": "demo", "runs": runs}))
+    data = json.loads(report.write_report(path, reps=50)["marl_eval"].read_text())
+    _check_marl_eval_layout(data)
+    assert set(data) == {"mamujoco", "combat_grid"}
+    cheetah = data["mamujoco"]["halfcheetah_2x3"]["imap"]
+    assert list(cheetah) == ["seed_0", "seed_1"]
+    assert cheetah["seed_0"]["step_1"] == {"step_count": 128, "episode_return": [1.0, 3.0]}
+    assert len(cheetah["seed_0"]["absolute_metrics"]["episode_return"]) == 20
+    combat = data["combat_grid"]["protoss_5_vs_5"]["imap"]["seed_0"]
+    assert combat["step_0"] == {"step_count": 64, "episode_return": [1.0, 2.0], "win_rate": [50.0]}
+    assert combat["absolute_metrics"]["win_rate"] == [75.0]
+    assert data["mamujoco"]["swimmer_2x1"]["imap"]["seed_0"]["absolute_metrics"] == {"episode_return": [7.0]}

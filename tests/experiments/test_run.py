@@ -50,3 +50,16 @@ def test_results_and_table_carry_the_paper_numbers(tmp_path):
     assert "10.0 ± 8.2" in table and "11.0 ± 8.2" in table     # measured mean ± std over seeds
     assert "1824.3 ± 181.5" in table and "3853.6 ± 359.0" in table   # the paper's
     assert (tmp_path / "curves.png").exists() and (tmp_path / "boxes.png").exists()
+
+
+def test_keep_best_keeps_each_seeds_best_actor_and_episode_fields():
+    best = {}
+    run.keep_best(best, {"w": np.array([[1.0, 1.0], [1.0, 1.0]])}, np.array([5.0, 1.0]))
+    run.keep_best(best, {"w": np.array([[2.0, 2.0], [2.0, 2.0]])}, np.array([3.0, 4.0]))
+    np.testing.assert_array_equal(best["actor"]["w"], [[1.0, 1.0], [2.0, 2.0]])
+    np.testing.assert_array_equal(best["score"], [5.0, 4.0])
+    episodes = [{"return": np.array([[1.0, 2.0], [3.0, 4.0]]), "won": np.array([[0.0, 1.0], [1.0, 1.0]])}]
+    absolute = {"return": np.arange(8.0).reshape(2, 4), "won": np.ones((2, 4))}
+    fields = run.episode_fields(episodes, absolute, 1)
+    assert fields == {"eval_returns": [[3.0, 4.0]], "absolute_returns": [4.0, 5.0, 6.0, 7.0],
+                      "eval_won": [[1.0, 1.0]], "absolute_won": [1.0, 1.0, 1.0, 1.0]}
