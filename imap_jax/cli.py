@@ -2,6 +2,7 @@
 
     python -m imap_jax train ENV=halfcheetah                 # IMAP on sparse rewards, 1 seed
     python -m imap_jax sweep ENV=halfcheetah SEEDS=5         # 5 seeds vmapped in one jit
+    python -m imap_jax sweep ENV=halfcheetah SEEDS=3 LR=1e-4,3e-4 ENT_COEF=0,0.01   # 4 points x 3 seeds
     python -m imap_jax train ENV=toy_continuous ALGO=sparse_mappo TOTAL_STEPS=20000
 
 Keys are Config fields in any case (see docs/trainer.md); `ENV_*` keys go to `envs.make`.
@@ -35,6 +36,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     if command == "sweep" and not any(o.lower().startswith("seeds=") for o in overrides):
         overrides = overrides + [f"SEEDS={SWEEP_DEFAULT_SEEDS}"]
+    if command == "sweep" and any("," in o.partition("=")[2] for o in overrides):
+        from imap_jax import sweep   # a grid of hyperparameters x seeds in one compiled call
+
+        return sweep.main(overrides)
     from imap_jax import host  # checkpoints, RESUME=<run dir>, NaN stop, TensorBoard (docs/runs.md)
 
     if host.split_resume(overrides)[0]:
