@@ -46,7 +46,7 @@ bench-envs: $(STAMP)
 # rendered episode: make render-combat SCENARIO=zerg_5_vs_5 OUT=zerg.gif
 BENCH_VENV := .venv-bench
 BENCH_STAMP := $(BENCH_VENV)/.stamp
-.PHONY: render-combat
+.PHONY: render-combat bench-jaxmarl
 
 $(BENCH_STAMP): requirements/bench.txt
 	test -x $(BENCH_VENV)/bin/python || $(PYTHON) -m venv $(BENCH_VENV)
@@ -58,6 +58,12 @@ bench-combat: $(STAMP) $(BENCH_STAMP)
 
 render-combat: $(STAMP)
 	$(PY) -m envs.combat.render $(or $(SCENARIO),protoss_5_vs_5) $(or $(OUT),combat.gif)
+
+# JaxMARL's own MAPPO (SMAX script) and IPPO (MABrax script) training functions on our envs via
+# envs.adapters.jaxmarl, in the benchmark venv; the scripts come from a JaxMARL checkout:
+#   make bench-jaxmarl JAXMARL_BASELINES=/path/to/JaxMARL/baselines [UPDATES=3 ...]
+bench-jaxmarl: $(BENCH_STAMP)
+	$(BENCH_VENV)/bin/python benchmarks/jaxmarl_adapter_check.py $(filter-out JAXMARL_BASELINES=%,$(OVERRIDES)) $(if $(JAXMARL_BASELINES),BASELINES=$(JAXMARL_BASELINES))
 
 bench-train: $(STAMP)
 	$(PY) benchmarks/bench_train.py $(OVERRIDES)
