@@ -23,7 +23,9 @@ Timing as benchmarks in the jaxmarl_train_speed method: trace+compile (AOT) apar
 """
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import math
 import os
 import platform
@@ -146,12 +148,13 @@ def run_baseline(which: str, opts):
     cfg["SEED"] = opts["SEED"]
     rng = jax.random.PRNGKey(cfg["SEED"])
     t0 = time.perf_counter()
-    if which == "mappo":
-        train = module.make_train(cfg)
-    else:
-        rng, rng_init = jax.random.split(rng)
-        train = module.make_train(cfg, rng_init)
-    compiled = jax.jit(train).lower(rng).compile()
+    with contextlib.redirect_stdout(io.StringIO()):  # the scripts print debug lines when tracing
+        if which == "mappo":
+            train = module.make_train(cfg)
+        else:
+            rng, rng_init = jax.random.split(rng)
+            train = module.make_train(cfg, rng_init)
+        compiled = jax.jit(train).lower(rng).compile()
     t1 = time.perf_counter()
     del LOG[:]
     jax.block_until_ready(compiled(rng))

@@ -115,14 +115,25 @@ def test_pettingzoo_errors():
         discrete.step({"agent_0": 3, "agent_1": 0})
 
 
-@pytest.mark.parametrize("name", ["protoss_5_vs_5", "toy_continuous"])
+def test_jaxmarl_names_and_spaces():
+    """JaxMARL's names (SMAX's `ally_i` for combat, MABrax's `agent_i` otherwise) and spaces."""
+    combat = envs.adapters.jaxmarl("protoss_5_vs_5")
+    assert combat.agents == [f"ally_{i}" for i in range(5)] and combat.num_allies == 5
+    assert combat.action_space("ally_0").n == combat.env.num_actions
+    assert combat.state_size == combat.env.state_size
+    cheetah = envs.adapters.jaxmarl("halfcheetah_2x3")
+    assert cheetah.agents == ["agent_0", "agent_1"]
+    assert [cheetah.action_space(a).shape for a in cheetah.agents] == [(3,), (3,)]
+    assert cheetah.observation_space("agent_1").shape == (cheetah.env.obs_size,)
+
+
+@pytest.mark.parametrize("name", ["toy_discrete", "toy_continuous"])
 def test_jaxmarl_interface(name):
     """Dict observations with `world_state`, masks, dones with `__all__`, per-agent infos, under
     jit(vmap); the key passed to `step` drives the auto-reset; `reset_state` is honoured."""
     jm = envs.adapters.jaxmarl(name, episode_length=1)  # every step ends an episode
     env, n = jm.env, jm.num_agents
-    prefix = "ally" if env.discrete else "agent"
-    assert jm.agents == [f"{prefix}_{i}" for i in range(n)]
+    assert jm.agents == [f"agent_{i}" for i in range(n)]
     first = jm.agents[0]
 
     def act(key, state):
