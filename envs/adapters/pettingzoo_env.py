@@ -75,7 +75,12 @@ def strong(tree):
     """`tree` with every leaf's weak type made strong, so that `step`'s output state has the same
     avals as `reset`'s and the jitted step compiles once (e.g. `jnp.where(done, 1.0, 0.0)` is
     weakly typed)."""
-    return jax.tree_util.tree_map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)
+    def leaf(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.extended):  # typed PRNG keys are never weak
+            return x
+        return jax.lax.convert_element_type(x, x.dtype)
+
+    return jax.tree_util.tree_map(leaf, tree)
 
 
 def compile_programs(env, compiler_options: Optional[Mapping[str, Any]] = None
