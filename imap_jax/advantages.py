@@ -17,8 +17,12 @@ Exact form: sum_i w_i delta_i = sum_i w_i r_i + gamma (1 - d_t) V'_t - V_t = D_t
 is linear, so A_t = sum_i w_i A_{i,t} + C_t with C_t = c_t + gamma lambda (1 - e_t) C_{t+1}: the
 paper's `(1 - gamma) w` constant becomes a geometric sum to the end of the episode (or rollout),
 which does not depend on the actions. The paper's literal form gives
-sum_i w_i delta_i = sum_i w_i r_i + n gamma V'_t - n gamma V_t, which is D_t - c_t only if
-`n gamma = 1`, so Proposition 4.2 does not hold for it in general (tests show both).
+sum_i w_i delta_i = sum_i w_i r_i + n gamma V'_t - n gamma V_t, which is D_t - c_t for every
+V, V' only if `n gamma = gamma` and `n gamma = 1`, i.e. `n = 1` and `gamma = 1`, so Proposition
+4.2 does not hold for it in general (tests show both).
+
+`prop42_gaps` checks both identities with `c_t` taken from the mixer bias (not as R - sum w r,
+which would make the check zero for any local rewards).
 """
 from __future__ import annotations
 
@@ -87,3 +91,18 @@ def dual_advantages(rewards, value, next_value, terminated, truncated, gamma: fl
 def residual_gae(residual, terminated, truncated, gamma: float, lam: float):
     """`C_t = c_t + gamma lambda (1 - e_t) C_{t+1}`: the mixer-bias term of Prop. 4.2. `[T, E]`."""
     return gae(residual, jnp.logical_or(terminated, truncated), gamma, lam)
+
+
+def prop42_gaps(rewards, adv_tot, adv_local, terminated, truncated, gamma: float, lam: float):
+    """Proposition 4.2's two identities, as residuals `[T, E]` (zero when it holds):
+
+    reward gap     R_t - sum_i w_i r_i,t - c_t
+    advantage gap  A_tot_t - sum_i w_i A_i,t - C_t      (C = GAE of c)
+
+    `rewards.residual` must be c_t from the mixer alone (`IPLRewardModel.rewards` gives
+    `b(s_t) - gamma (1 - d_t) b(s_{t+1})`), so wrong local rewards or a state-dependent mixer
+    show up here."""
+    weights = rewards.weights
+    reward_gap = rewards.global_reward - jnp.sum(weights * rewards.local_reward, axis=-1) - rewards.residual
+    const = residual_gae(rewards.residual, terminated, truncated, gamma, lam)
+    return reward_gap, adv_tot - jnp.sum(weights * adv_local, axis=-1) - const

@@ -30,6 +30,11 @@ FAMILY_DEFAULTS: Dict[str, Dict[str, Any]] = {
 }
 
 
+# ADV_NORM was a boolean; old configs (true/false) still load
+ADV_NORM_ALIASES = {"true": "joint", "false": "none", "1": "joint", "0": "none"}
+ADV_NORM_MODES = ("joint", "per_agent", "none")
+
+
 class ConfigError(ValueError):
     """A configuration value that cannot run; the message says what to change."""
 
@@ -59,7 +64,7 @@ class Config:
     epochs: int = 10
     minibatch_size: Optional[int] = None
     max_grad_norm: float = 10.0
-    adv_norm: bool = True
+    adv_norm: str = "joint"     # joint (one mean/std over agents) | per_agent | none; true/false = joint/none
     value_norm: bool = True
     # networks
     actor: str = "mlp"
@@ -86,6 +91,9 @@ class Config:
     buffer_episodes: Optional[int] = None
     tape_len: Optional[int] = None
     # preferences
+    pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
+    pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
+    stagger: bool = False       # random warm-up steps per env at init: episode phases decorrelated
     judge: str = "rule"
     ties: str = "drop"
     split_update: bool = False
@@ -116,6 +124,7 @@ class Config:
             if getattr(self, key) is None:
                 set_(key, value)
         set_("batch_size", self.num_envs * self.rollout_len)
+        set_("adv_norm", ADV_NORM_ALIASES.get(str(self.adv_norm).lower(), self.adv_norm))
         self._validate()
         set_("num_minibatches", self.batch_size // self.minibatch_size)
         set_("num_iterations", self.total_steps // self.batch_size)
@@ -167,6 +176,15 @@ class Config:
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
         need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
+        need(self.adv_norm in ADV_NORM_MODES,
+             f"ADV_NORM={self.adv_norm} is unknown; choose {', '.join(ADV_NORM_MODES)}.")
+        need(self.pref_gamma is None or 0.0 < self.pref_gamma <= 1.0,
+             f"PREF_GAMMA={self.pref_gamma} must be in (0, 1] (1 = undiscounted BT logit).")
+        new_pairs = self.rm_steps * self.rm_pairs
+        need(self.pref_buffer >= 0, f"PREF_BUFFER={self.pref_buffer} must be >= 0 (0 = off).")
+        need(self.pref_buffer == 0 or self.pref_buffer >= new_pairs,
+             f"PREF_BUFFER={self.pref_buffer} is smaller than the RM_STEPS*RM_PAIRS={new_pairs} pairs "
+             f"labelled per iteration; set PREF_BUFFER=0 (off) or at least {new_pairs}.")
         for size_key in ("buffer_episodes", "tape_len"):
             value = getattr(self, size_key)
             need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")

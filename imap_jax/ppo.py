@@ -70,6 +70,28 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
     return (adv - jnp.mean(adv)) / (jnp.std(adv) + ADV_EPS)
 
 
+def normalize_advantages_per_agent(adv: jax.Array) -> jax.Array:
+    """Zero mean, unit std per agent: statistics over every axis but the last (`[..., N]`).
+
+    Invariant to a positive scale per agent, `A_i -> c_i A_i`: the linear mixer's freedom
+    `w_i -> c_i w_i, q_i, v_i -> q_i / c_i, v_i / c_i` scales the exact local advantage A_i by
+    1 / c_i, so only this normalisation makes the local streams independent of it."""
+    axes = tuple(range(adv.ndim - 1))
+    mean = jnp.mean(adv, axis=axes, keepdims=True)
+    return (adv - mean) / (jnp.std(adv, axis=axes, keepdims=True) + ADV_EPS)
+
+
+def apply_advantage_norm(adv: jax.Array, mode: str) -> jax.Array:
+    """ADV_NORM: 'joint' (whole batch, agents together), 'per_agent', or 'none'. `adv [..., N]`."""
+    if mode == "joint":
+        return normalize_advantages(adv)
+    if mode == "per_agent":
+        return normalize_advantages_per_agent(adv)
+    if mode == "none":
+        return adv
+    raise ValueError(f"advantage normalisation must be joint, per_agent or none, got {mode!r}")
+
+
 class PPOBatch(NamedTuple):
     """Training samples: flattened `[B, ...]` (B = T * E) for feed-forward actors; time-major
     `[T, E, ...]` (shapes below with `B` read as `T, E`) plus `first` and `carry0` for recurrent ones."""

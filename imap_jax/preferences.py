@@ -26,7 +26,7 @@ from typing import Callable, Dict, List, NamedTuple, Tuple
 import jax
 import jax.numpy as jnp
 
-from imap_jax.rollout import EpisodeIndex, usable_episodes
+from imap_jax.rollout import EpisodeBatch, EpisodeIndex, EpisodeTape, gather_episodes, usable_episodes
 
 
 class Judge(NamedTuple):
@@ -102,11 +102,16 @@ class PairSample(NamedTuple):
 
 
 def sample_pairs(index: EpisodeIndex, counter: jax.Array, tape_len: int, key: jax.Array,
-                 shape: Tuple[int, ...]) -> PairSample:
-    """Uniform pairs of distinct usable episodes; `usable` is False while fewer than 2 exist."""
+                 shape: Tuple[int, ...], fresh_after=None) -> PairSample:
+    """Uniform pairs of distinct usable episodes; `usable` is False while fewer than 2 exist.
+
+    `fresh_after` (a run step, optional): the first episode of each pair must have ended at or
+    after it (an episode of this iteration's rollout), so no pair is drawn twice across
+    iterations for the preference buffer; the second is any other usable episode."""
     ok = usable_episodes(index, counter, tape_len)
-    logits = jnp.where(ok, 0.0, -jnp.inf)
-    safe = jnp.where(jnp.any(ok), logits, 0.0)
+    ok_a = ok if fresh_after is None else ok & (index.start + index.length - 1 >= fresh_after)
+    logits = jnp.where(ok_a, 0.0, -jnp.inf)
+    safe = jnp.where(jnp.any(ok_a), logits, 0.0)
     key_a, key_b = jax.random.split(key)
     a = jax.random.categorical(key_a, safe, shape=shape)
     slots = jnp.arange(ok.shape[0])
@@ -114,7 +119,7 @@ def sample_pairs(index: EpisodeIndex, counter: jax.Array, tape_len: int, key: ja
     logits_b = jnp.where(jnp.all(jnp.isinf(logits_b), axis=-1, keepdims=True), 0.0, logits_b)
     keys_b = jax.random.split(key_b, a.size)
     b = jax.vmap(jax.random.categorical)(keys_b, logits_b).reshape(shape)
-    usable = jnp.logical_and(jnp.sum(ok) >= 2, jnp.logical_and(ok[a], ok[b]))
+    usable = jnp.logical_and(jnp.sum(ok) >= 2, jnp.logical_and(ok_a[a], ok[b]))
     usable = jnp.logical_and(usable, a != b)
     return PairSample(a.astype(jnp.int32), b.astype(jnp.int32), usable)
 
@@ -132,3 +137,52 @@ def pair_inputs(index: EpisodeIndex, pairs: PairSample):
     """What a host judge sees: `(features_a, features_b, return_a, return_b)` with the pair shape."""
     return (index.features[pairs.a], index.features[pairs.b],
             index.sparse_return[pairs.a], index.sparse_return[pairs.b])
+
+
+# -- the preference buffer P (Algorithm 1, lines 2, 5-14) ------------------------------------------
+
+class PrefBuffer(NamedTuple):
+    """FIFO of labelled pairs, each with a copy of its two episodes (`C` = PREF_BUFFER pairs).
+
+    The episodes are copied in because the tape they come from is overwritten after about one
+    episode length; a pair then stays usable for as long as it is in P. Slots `[0, count)` hold
+    pairs (filled in order, then overwritten oldest first from `ptr`)."""
+
+    a: EpisodeBatch        # [C, L, ...] first episode of each pair
+    b: EpisodeBatch        # [C, L, ...] second episode
+    p_a_better: jax.Array  # [C] its label (from the judge, once)
+    count: jax.Array       # [] int32 pairs held (<= C)
+    ptr: jax.Array         # [] int32 next slot to write
+
+
+def pref_buffer_init(tape: EpisodeTape, index: EpisodeIndex, capacity: int, max_len: int) -> PrefBuffer:
+    """An empty P whose episode arrays have the tape's field shapes `[C, max_len, ...]`."""
+    empty = gather_episodes(tape, index, jnp.zeros((capacity,), jnp.int32), max_len)
+    empty = jax.tree_util.tree_map(jnp.zeros_like, empty)
+    zero = jnp.zeros((), jnp.int32)
+    return PrefBuffer(empty, empty, jnp.zeros((capacity,)), zero, zero)
+
+
+def pref_buffer_add(buf: PrefBuffer, ep_a: EpisodeBatch, ep_b: EpisodeBatch, p_a_better, valid) -> PrefBuffer:
+    """Append the valid pairs of `[K]` (order kept) FIFO; `K <= C` (Config checks it)."""
+    capacity = buf.p_a_better.shape[0]
+    order = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    slot = jnp.where(valid, (buf.ptr + order) % capacity, capacity)   # capacity = dropped
+    put = lambda store, x: store.at[slot].set(x.astype(store.dtype), mode="drop")  # noqa: E731
+    added = jnp.sum(valid.astype(jnp.int32))
+    return PrefBuffer(jax.tree_util.tree_map(put, buf.a, ep_a), jax.tree_util.tree_map(put, buf.b, ep_b),
+                      put(buf.p_a_better, p_a_better), jnp.minimum(buf.count + added, capacity),
+                      (buf.ptr + added) % capacity)
+
+
+def pref_buffer_sample(buf: PrefBuffer, key: jax.Array, shape: Tuple[int, ...]):
+    """Uniform slots with replacement among the held pairs: `-> (slots [shape], valid [shape])`
+    (valid is False while P is empty)."""
+    slots = jax.random.randint(key, shape, 0, jnp.maximum(buf.count, 1))
+    return slots.astype(jnp.int32), jnp.broadcast_to(buf.count > 0, shape)
+
+
+def pref_buffer_take(buf: PrefBuffer, slots: jax.Array):
+    """`(ep_a, ep_b, p_a_better)` of the pairs at `slots [P]`."""
+    take = lambda x: x[slots]  # noqa: E731
+    return jax.tree_util.tree_map(take, buf.a), jax.tree_util.tree_map(take, buf.b), buf.p_a_better[slots]

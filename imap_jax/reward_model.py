@@ -6,7 +6,10 @@ Per episode (steps t = 0..L-1, o_{t+1} the observation each step reached):
     V_tot(s)        = sum_i w_i v_i(o_i) + w
     R_t             = Q_tot(s_t, a_t) - gamma * (1 - term_t) * V_tot(s_{t+1})
                       (termination: V(s_{t+1}) = 0; truncation keeps V(s_{t+1}))
-    S(sigma)        = sum_t gamma^t R_t                                (discounted implicit return)
+    S(sigma)        = sum_t gamma_P^t R_t                              (discounted implicit return)
+
+`gamma_P` is PREF_GAMMA, by default GAMMA (the paper's P_R); PREF_GAMMA=1 is the plain sum, so
+late steps of long episodes weigh as much as early ones in the label's logit.
 
 Q-step (q_i and the mixer; v fixed): Bradley-Terry cross-entropy of the labels plus the chi^2
 regulariser, i.e. maximising the concave phi(R) = -chi2_coef * R^2 on every step of the pair
@@ -30,7 +33,9 @@ whose minimiser is V_tot = beta log E_a[exp(Q_tot / beta)]. Algorithm 1: `rm_ste
 
 Rewards for PPO (on the rollout batch): global R_t as above and local
 `r_i = q_i(o_{i,t}, a_{i,t}) - gamma (1 - term_t) v_i(o_{i,t+1})`, with the mixer weights at s_t
-and the residual `c_t = R_t - sum_i w_i r_i` (= `w (1 - gamma (1 - term_t))` for the linear mixer).
+and the mixer's constant `c_t = w(s_t) - gamma (1 - term_t) w(s_{t+1})` computed from the mixer
+bias alone (= `w (1 - gamma (1 - term_t))` for the linear mixer), so `R_t - sum_i w_i r_i - c_t`
+is zero exactly when Proposition 4.2's decomposition holds (linear mixer, right local rewards).
 """
 from __future__ import annotations
 
@@ -52,7 +57,7 @@ class RewardOut(NamedTuple):
     global_reward: jax.Array            # [T, E]    R_t
     local_reward: Optional[jax.Array]   # [T, E, N] r_{i,t} (None: the source has no local rewards)
     weights: Optional[jax.Array]        # [T, E, N] mixer weights w_i at s_t
-    residual: Optional[jax.Array]       # [T, E]    c_t = R_t - sum_i w_i r_{i,t}
+    residual: Optional[jax.Array]       # [T, E]    c_t = b(s_t) - gamma (1 - d_t) b(s_{t+1}), mixer bias b
     q_minus_v: Optional[jax.Array]      # [T, E]    Q_tot(s_t, a_t) - V_tot(s_t) (for AWBC losses)
 
 
@@ -106,6 +111,7 @@ class IPLRewardModel:
     def __init__(self, env, config):
         self.env = env
         self.gamma = config.gamma
+        self.pref_gamma = config.gamma if config.pref_gamma is None else config.pref_gamma
         self.beta = config.beta
         self.chi2_coef = config.chi2_coef
         self.local_chi2_coef = config.local_chi2_coef
@@ -190,8 +196,8 @@ class IPLRewardModel:
             return r, q - self.gamma * not_term[..., None] * v_next      # [P, L], [P, L, N]
 
         (r_a, local_a), (r_b, local_b) = rewards(episodes_a), rewards(episodes_b)
-        s_a = discounted_sum(r_a, episodes_a.mask, self.gamma)
-        s_b = discounted_sum(r_b, episodes_b.mask, self.gamma)
+        s_a = discounted_sum(r_a, episodes_a.mask, self.pref_gamma)   # PREF_GAMMA (default GAMMA)
+        s_b = discounted_sum(r_b, episodes_b.mask, self.pref_gamma)
         logit = s_a - s_b
         pref = bt_loss(logit, p_a_better, valid)
         step_mask = jnp.concatenate([episodes_a.mask & valid[:, None], episodes_b.mask & valid[:, None]])
@@ -263,6 +269,7 @@ class IPLRewardModel:
             traj.next_global_state, traj.terminated)
         not_term = 1.0 - traj.terminated.astype(jnp.float32)
         local = q - self.gamma * not_term[..., None] * v_next
-        residual = reward - jnp.sum(w * local, axis=-1)
+        _, b_next = self.mixer_weights(params.mixer, traj.next_global_state)
+        residual = b - self.gamma * not_term * b_next     # from the mixer alone, not R - sum w r
         v_tot = networks.mix((w, b), self.local_v(params.v, traj.obs))
         return RewardOut(reward, local, w, residual, q_tot - v_tot)

@@ -134,6 +134,38 @@ def init_rollout_state(env, key, num_envs: int, tape_len: int, buffer_episodes: 
                         jnp.zeros((num_envs,)), actor_carry, actor_carry)
 
 
+def warm_up(env, policy, actor_params, rollout_state: RolloutState, key, max_steps: int) -> RolloutState:
+    """STAGGER: step env e `k_e ~ U{0, ..., max_steps - 1}` times under the initial policy, unrecorded,
+    so the envs' episodes end at different phases (the env's own step counters run on, so each
+    episode still ends at the env's limit).
+
+    An env that took warm-up steps starts with a partial episode whose first steps are not on the
+    tape: its `ep_start` is set below `-tape_len`, so that episode never counts as usable and is
+    never paired (its env-side metrics, return and length, are those of the whole episode).
+    Costs `max_steps` vmapped env steps, once."""
+    num_envs = rollout_state.ep_start.shape[0]
+    key_k, key_steps = jax.random.split(key)
+    k = jax.random.randint(key_k, (num_envs,), 0, max_steps)
+    carry0 = policy.initial_carry(num_envs)
+    first = jnp.ones((num_envs,), bool)
+
+    def step(es, xs):
+        i, key_t = xs
+        _, action, _ = jax.vmap(policy.sample_step, in_axes=(None, 0, 0, 0, 0, 0))(
+            actor_params, carry0, es.obs, es.avail_actions, first, jax.random.split(key_t, num_envs))
+        env_action = action if env.discrete else jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
+        ns = jax.vmap(env.step)(es, env_action)
+        take = i < k
+        return jax.tree_util.tree_map(
+            lambda new, old: jnp.where(take.reshape(take.shape + (1,) * (new.ndim - 1)), new, old), ns, es), None
+
+    env_state, _ = jax.lax.scan(step, rollout_state.env_state,
+                                (jnp.arange(max_steps), jax.random.split(key_steps, max_steps)))
+    tape_len = rollout_state.tape.terminated.shape[0]
+    ep_start = jnp.where(k > 0, -(tape_len + 1), rollout_state.ep_start).astype(jnp.int32)
+    return rollout_state._replace(env_state=env_state, ep_start=ep_start)
+
+
 def _write_tape(tape: EpisodeTape, row: jax.Array, tr: Transition) -> EpisodeTape:
     """Write one step of every env (`tr` fields `[E, ...]`) at tape row `row`."""
     put = lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), row, 0)  # noqa: E731

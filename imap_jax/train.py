@@ -24,7 +24,7 @@ import envs
 from imap_jax import advantages, algorithms, networks, ppo, preferences
 from imap_jax.config import Config, ConfigError
 from imap_jax.rollout import (
-    RolloutState, Transition, gather_episodes, init_rollout_state, make_rollout,
+    RolloutState, Transition, gather_episodes, init_rollout_state, make_rollout, warm_up,
 )
 
 TAPE_EPISODES = 2  # default tape length in episode lengths
@@ -40,6 +40,7 @@ class TrainState(NamedTuple):
     rollout: RolloutState
     key: jax.Array
     iteration: jax.Array   # [] int32
+    pref: Any = ()         # preferences.PrefBuffer when PREF_BUFFER > 0; () (no leaves) otherwise
 
 
 class Trainer:
@@ -64,6 +65,7 @@ class Trainer:
             raise ConfigError(f"TAPE_LEN={self.tape_len} cannot hold one episode of "
                               f"{env.episode_length} steps; set TAPE_LEN >= {2 * env.episode_length}.")
         self.buffer_episodes = config.buffer_episodes or 2 * config.num_envs
+        self.uses_pref_buffer = bool(config.pref_buffer > 0 and self.source.uses_preferences)
         hidden = (config.hidden, config.hidden)
         gru_hidden = config.gru_hidden if config.actor == "gru" else None
         self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init, gru_hidden)
@@ -82,8 +84,15 @@ class Trainer:
         num_envs = self.config.num_envs
         rollout = init_rollout_state(self.env, key_env, num_envs, self.tape_len, self.buffer_episodes,
                                      self.policy.initial_carry(num_envs))
+        if self.config.stagger:
+            rollout = warm_up(self.env, self.policy, params.actor, rollout, jax.random.fold_in(key_env, 1),
+                              self.env.episode_length)
+        pref = ()
+        if self.uses_pref_buffer:
+            pref = preferences.pref_buffer_init(rollout.tape, rollout.index, self.config.pref_buffer,
+                                                self.env.episode_length)
         return TrainState(params, self.ppo_init(params), ppo.value_norm_init(),
-                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32))
+                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32), pref)
 
     # -- collect: rollout + pair sampling --------------------------------------------------------
     def collect(self, state: TrainState):
@@ -96,8 +105,10 @@ class Trainer:
         copy serves every variant that shares the env (their TrainStates differ elsewhere)."""
         key, key_roll, key_pairs = jax.random.split(key, 3)
         rollout, traj = self.rollout(actor_params, rollout, key_roll)
+        # with P, each new pair has an episode of this rollout, so no pair is drawn (labelled) twice
+        fresh_after = rollout.counter - self.config.rollout_len if self.uses_pref_buffer else None
         pairs = preferences.sample_pairs(rollout.index, rollout.counter, self.tape_len, key_pairs,
-                                         (self.config.rm_steps, self.config.rm_pairs))
+                                         (self.config.rm_steps, self.config.rm_pairs), fresh_after)
         return rollout, key, traj, pairs
 
     def label(self, state: TrainState, pairs):
@@ -107,20 +118,38 @@ class Trainer:
         return preferences.label_pairs_in_jit(self.judge, state.rollout.index, pairs)
 
     # -- learn: reward model -> advantages -> PPO --------------------------------------------------
-    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid, traj: Transition):
+    def _add_to_pref_buffer(self, state: TrainState, pairs, p_a_better, valid):
+        """P with this iteration's labelled pairs appended (their episodes copied off the tape)."""
+        rs, max_len = state.rollout, self.env.episode_length
+        flat = lambda x: x.reshape(-1)  # noqa: E731
+        ep_a = gather_episodes(rs.tape, rs.index, flat(pairs.a), max_len)
+        ep_b = gather_episodes(rs.tape, rs.index, flat(pairs.b), max_len)
+        return preferences.pref_buffer_add(state.pref, ep_a, ep_b, flat(p_a_better), flat(valid))
+
+    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid, traj: Transition,
+                             pref_key=None):
+        """rm_steps rounds of the source's update on pairs of the tape (pairs [rm_steps, rm_pairs]),
+        or, with P (`state.pref`), on minibatches sampled from P with `pref_key`."""
         rs = state.rollout
         max_len = self.env.episode_length
         on_rollout = self.config.rm_v_data == "rollout" and getattr(self.source, "has_v_step", False)
+        from_buffer = self.uses_pref_buffer
 
         def step(rm_state, xs):
             a, b, p, ok, transitions = xs
-            ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
-            ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
+            if from_buffer:          # a, b: the same slots of P; p is read from P
+                ep_a, ep_b, p = preferences.pref_buffer_take(state.pref, a)
+            else:
+                ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
+                ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
             extra = (transitions,) if on_rollout else ()     # sources without a V-step take none
             return self.source.update_step(rm_state, ep_a, ep_b, p, ok, *extra)
 
         if not self.source.uses_preferences:
             return state.rm_state, {}
+        if from_buffer:
+            slots, ok = preferences.pref_buffer_sample(state.pref, pref_key, pairs.a.shape)
+            pairs, valid = pairs._replace(a=slots, b=slots), ok
         transitions = None
         if on_rollout:   # the rollout batch [T, E] in rm_steps equal minibatches (remainder dropped)
             steps = self.config.rm_steps
@@ -139,7 +168,14 @@ class Trainer:
         """`-> (state, metrics)`; labels from any judge (in jit or host)."""
         cfg = self.config
         valid = jnp.logical_and(valid, pairs.usable)
-        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid, traj)
+        pref_key, pref_metrics = None, {}
+        if self.uses_pref_buffer:   # Algorithm 1: add the labelled pairs to P, then sample from P
+            state = state._replace(pref=self._add_to_pref_buffer(state, pairs, p_a_better, valid),
+                                   key=jax.random.fold_in(state.key, 1))
+            pref_key = jax.random.fold_in(state.key, 2)
+            pref_metrics = {"pref/added": jnp.sum(valid).astype(jnp.float32),
+                            "pref/buffer_pairs": state.pref.count.astype(jnp.float32)}
+        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid, traj, pref_key)
         rewards = self.source.rewards(rm_state, traj)
 
         raw_value, value = self._values(state.params.critic, state.value_norm, traj.global_state)
@@ -152,8 +188,7 @@ class Trainer:
             adv_agents = adv_local
         else:
             adv_agents = jnp.broadcast_to(adv_tot[..., None], adv_tot.shape + (num_agents,))
-        if cfg.adv_norm:
-            adv_agents = ppo.normalize_advantages(adv_agents)
+        adv_agents = ppo.apply_advantage_norm(adv_agents, cfg.adv_norm)
         vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
         target = ppo.normalize(vn, returns)
         if not cfg.value_norm:
@@ -170,18 +205,20 @@ class Trainer:
             batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         key, key_ppo = jax.random.split(state.key)
         params, opt, ppo_metrics = self.ppo_update(state.params, state.opt, batch, key_ppo)
-        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics)
+        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics, **pref_metrics)
         metrics["train/reward_mean"] = jnp.mean(rewards.global_reward)
         metrics["train/reward_std"] = jnp.std(rewards.global_reward)
         if rewards.weights is not None:
             metrics["rm/w_mean"] = jnp.mean(rewards.weights)
             metrics["rm/w_min"] = jnp.min(rewards.weights)
-            residual = advantages.residual_gae(rewards.residual, traj.terminated, traj.truncated,
-                                               cfg.gamma, cfg.gae_lambda)
-            gap = adv_tot - jnp.sum(rewards.weights * adv_local, axis=-1) - residual
-            metrics["adv/prop42_gap"] = jnp.mean(jnp.abs(gap))
+            # c_t comes from the mixer bias alone, so both gaps are zero only when
+            # R = sum_i w_i r_i + c_t holds (Prop. 4.2; nonzero e.g. with MIXER=hyper)
+            reward_gap, adv_gap = advantages.prop42_gaps(rewards, adv_tot, adv_local, traj.terminated,
+                                                         traj.truncated, cfg.gamma, cfg.gae_lambda)
+            metrics["adv/prop42_gap"] = jnp.mean(jnp.abs(adv_gap))
+            metrics["rm/decomp_gap"] = jnp.mean(jnp.abs(reward_gap))
         new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
-                               state.rollout, key, state.iteration + 1)
+                               state.rollout, key, state.iteration + 1, state.pref)
         return new_state, metrics
 
     def _episode_metrics(self, traj: Transition) -> Dict[str, jax.Array]:
@@ -223,12 +260,24 @@ def _host_labels(trainer: Trainer, state: TrainState, pairs):
     feats_a, feats_b, ret_a, ret_b = jax.device_get(jax.vmap(preferences.pair_inputs)(index, pairs))
     shape = ret_a.shape
     flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
-    if trainer.judge.host:
-        p, valid = trainer.judge.fn(flat(feats_a), flat(feats_b), flat(ret_a), flat(ret_b))
+    inputs = [flat(x) for x in (feats_a, feats_b, ret_a, ret_b)]
+    if trainer.uses_pref_buffer:   # with P, only usable pairs go to the judge (each labelled once)
+        keep = np.asarray(jax.device_get(pairs.usable)).reshape(-1)
+        p, valid = np.full(keep.shape, 0.5, np.float32), np.zeros(keep.shape, bool)
+        if keep.any():
+            p_kept, valid_kept = _judge_call(trainer, [x[keep] for x in inputs])
+            p[keep], valid[keep] = np.asarray(p_kept, np.float32), np.asarray(valid_kept, bool)
     else:
-        p, valid = jax.vmap(trainer.judge.fn)(flat(feats_a), flat(feats_b), flat(ret_a), flat(ret_b))
+        p, valid = _judge_call(trainer, inputs)
     return (jnp.asarray(np.asarray(p, np.float32).reshape(shape)),
             jnp.asarray(np.asarray(valid, bool).reshape(shape)))
+
+
+def _judge_call(trainer: Trainer, inputs):
+    """The host judge (numpy) or an in-jit judge vmapped, on flat `(feats_a, feats_b, ret_a, ret_b)`."""
+    if trainer.judge.host:
+        return trainer.judge.fn(*inputs)
+    return jax.vmap(trainer.judge.fn)(*inputs)
 
 
 def host_judge_metrics(judge, num_seeds: int) -> Dict[str, jax.Array]:

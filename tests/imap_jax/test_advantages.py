@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import envs
-from imap_jax import advantages
+from imap_jax import advantages, networks, ppo
 from imap_jax.config import parse_overrides
 from imap_jax.reward_model import IPLRewardModel
 from imap_jax.rollout import Transition
@@ -87,7 +87,7 @@ def random_rewards():
     rewards = jax.jit(model.rewards)(state, traj)
     value = jnp.asarray(rng.normal(size=(T, E)), jnp.float32)
     next_value = jnp.asarray(rng.normal(size=(T, E)), jnp.float32)
-    return rewards, value, next_value, traj, mixer
+    return rewards, value, next_value, traj, mixer, model, state
 
 
 def _gap(rewards, value, next_value, traj, mode):
@@ -98,7 +98,7 @@ def _gap(rewards, value, next_value, traj, mode):
 
 
 def test_linear_mixer_decomposes_the_implicit_reward(random_rewards):
-    rewards, _, _, traj, mixer = random_rewards
+    rewards, _, _, traj, mixer, *_ = random_rewards
     w = jax.nn.softplus(mixer["params"]["u"]) + 0.01
     np.testing.assert_allclose(rewards.weights[0, 0], w, rtol=1e-5)
     # R = sum_i w_i r_i + w (1 - gamma (1 - d)): the paper's (1 - gamma) w, and w at terminal steps
@@ -114,3 +114,62 @@ def test_prop_4_2_holds_exactly_for_the_exact_local_delta(random_rewards):
 def test_prop_4_2_fails_for_the_papers_literal_local_delta(random_rewards):
     gap, scale = _gap(*random_rewards[:4], "paper")
     assert gap.max() > 0.1 * scale.mean()
+
+
+def _independent_global_reward(model, state, traj):
+    """R_t from Q_tot and V_tot of the networks (not from `model.rewards`): `[T, E]`."""
+    p = state.params._replace(v=state.target.v)
+    q_tot = networks.mix(model.mixer_weights(p.mixer, traj.global_state), model.local_q(p.q, traj.obs, traj.action))
+    v_next = networks.mix(model.mixer_weights(p.mixer, traj.next_global_state), model.local_v(p.v, traj.next_obs))
+    return q_tot - GAMMA * (1.0 - traj.terminated.astype(jnp.float32)) * v_next
+
+
+def test_prop_4_2_check_catches_wrong_local_rewards(random_rewards):
+    rewards, value, next_value, traj, _, model, state = random_rewards
+    r_tot = jax.jit(lambda st, tr: _independent_global_reward(model, st, tr))(state, traj)
+    np.testing.assert_allclose(rewards.global_reward, r_tot, rtol=1e-5, atol=1e-5)
+
+    @jax.jit
+    def max_gaps(rw):
+        a_tot, a_loc, _ = advantages.dual_advantages(rw, value, next_value, traj.terminated, traj.truncated,
+                                                     GAMMA, LAM, "exact")
+        reward_gap, adv_gap = advantages.prop42_gaps(rw, a_tot, a_loc, traj.terminated, traj.truncated, GAMMA, LAM)
+        return jnp.max(jnp.abs(reward_gap)), jnp.max(jnp.abs(adv_gap))
+
+    def gaps(rw):
+        return tuple(float(x) for x in max_gaps(rw))
+
+    scale = float(jnp.max(jnp.abs(r_tot)))
+    assert max(gaps(rewards)) < 1e-4 * max(1.0, scale)                  # the right r_i: both identities hold
+    noise = 0.1 * jax.random.normal(jax.random.PRNGKey(5), rewards.local_reward.shape[:-1])
+    wrong = rewards._replace(local_reward=rewards.local_reward.at[..., 0].add(noise))
+    reward_gap, adv_gap = gaps(wrong)
+    assert reward_gap > 0.02 and adv_gap > 0.02                          # a perturbed r_0 is caught
+    # the old definition (c_t = R_t - sum_i w_i r_i) hid it: the gap is zero by construction
+    hidden = wrong._replace(residual=r_tot - jnp.sum(wrong.weights * wrong.local_reward, -1))
+    assert max(gaps(hidden)) < 1e-4 * max(1.0, scale)
+
+
+def test_per_agent_advantage_norm_removes_the_mixer_scale_freedom(random_rewards):
+    """w_0 -> c w_0 with q_0, v_0 -> q_0 / c, v_0 / c leaves Q_tot, V_tot and every loss unchanged;
+    the exact local advantage A_0 scales by 1 / c. ADV_NORM=per_agent gives the actors the same
+    advantages either way; the joint normalisation (the old behaviour) does not."""
+    rewards, value, next_value, traj, *_ = random_rewards
+    c = jnp.array([4.0, 1.0, 1.0])
+    scaled = rewards._replace(weights=rewards.weights * c, local_reward=rewards.local_reward / c)
+    np.testing.assert_allclose(jnp.sum(scaled.weights * scaled.local_reward, -1),
+                               jnp.sum(rewards.weights * rewards.local_reward, -1), rtol=1e-5, atol=1e-6)
+
+    @jax.jit
+    def local_adv(rw):
+        return advantages.dual_advantages(rw, value, next_value, traj.terminated, traj.truncated,
+                                          GAMMA, LAM, "exact")[1]
+
+    a, a_scaled = local_adv(rewards), local_adv(scaled)
+    np.testing.assert_allclose(a_scaled, a / c, rtol=1e-4, atol=1e-6)
+    per_agent = ppo.apply_advantage_norm(a, "per_agent")
+    np.testing.assert_allclose(ppo.apply_advantage_norm(a_scaled, "per_agent"), per_agent, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(jnp.std(per_agent, axis=(0, 1)), 1.0, rtol=1e-4)
+    joint, joint_scaled = ppo.apply_advantage_norm(a, "joint"), ppo.apply_advantage_norm(a_scaled, "joint")
+    assert float(jnp.max(jnp.abs(joint - joint_scaled))) > 0.1
+    np.testing.assert_array_equal(ppo.apply_advantage_norm(a, "joint"), ppo.normalize_advantages(a))

@@ -60,3 +60,48 @@ def test_prop_4_3_joint_gradient_is_w_weighted_sum_of_local_gradients():
     cross = a_tot + 0.5 * jnp.outer(a1, a2)
     g_cross = jax.grad(lambda th: jnp.sum(jax.nn.softmax(th[0])[:, None] * jax.nn.softmax(th[1])[None, :] * cross))(theta)
     assert not np.allclose(g_cross[0], w[0] * jax.grad(local)(theta[0], a1), atol=1e-3)
+
+
+def test_prop_4_3_through_the_projects_ppo_loss():
+    """Prop. 4.3 with `ppo.ppo_actor_loss` itself: at the old policy (ratio 1), the gradient for
+    agent i of the PPO loss fed A_tot equals w_i times its gradient fed the local stream A_i.
+
+    Exact, not in expectation: the batch lists joint actions with counts 16 pi_1(a_1) pi_2(a_2)
+    (probabilities in quarters), so batch means are the policy's expectations."""
+    from types import SimpleNamespace
+
+    p1, p2 = np.array([0.5, 0.25, 0.25]), np.array([0.25, 0.5, 0.25])
+    theta = (jnp.log(jnp.asarray(p1)), jnp.log(jnp.asarray(p2)))
+    counts = np.rint(16 * np.outer(p1, p2)).astype(int)
+    joint = np.array([(i, j) for i in range(3) for j in range(3) for _ in range(counts[i, j])])   # [16, 2]
+    rng = np.random.default_rng(4)
+    adv1, adv2 = rng.normal(size=3), rng.normal(size=3)
+    w, c = np.array([0.4, 1.7]), 0.9
+    local = np.stack([adv1[joint[:, 0]], adv2[joint[:, 1]]], axis=1)                # [16, 2] A_i(a_i)
+    a_tot = w[0] * local[:, 0] + w[1] * local[:, 1] + c                             # [16]
+    config = SimpleNamespace(clip_eps=0.2, ent_coef=0.0)
+
+    def log_prob(th):
+        return jnp.stack([jax.nn.log_softmax(th[0])[joint[:, 0]], jax.nn.log_softmax(th[1])[joint[:, 1]]], 1)
+
+    old = jax.lax.stop_gradient(log_prob(theta))
+
+    def loss(th, advantage):
+        zeros = jnp.zeros((16,))
+        batch = ppo.PPOBatch(obs=zeros, avail=zeros, action=jnp.asarray(joint), log_prob=old,
+                             advantage=jnp.asarray(advantage, jnp.float32), global_state=zeros,
+                             value_old=zeros, target=zeros, q_minus_v=zeros)
+        return ppo.ppo_actor_loss(log_prob(th), jnp.zeros((16, 2)), batch, config)[0]
+
+    g_tot = jax.grad(loss)(theta, np.repeat(a_tot[:, None], 2, axis=1))
+    g_loc = jax.grad(loss)(theta, local)
+    for i in range(2):
+        np.testing.assert_allclose(g_tot[i], w[i] * g_loc[i], rtol=1e-5, atol=1e-6)
+    # it is the policy gradient of E[A_tot] (minus, the loss is minimised), so the batch is exact
+    exact = jax.grad(lambda th: jnp.sum(jax.nn.softmax(th[0])[:, None] * jax.nn.softmax(th[1])[None, :]
+                                        * (w[0] * adv1[:, None] + w[1] * adv2[None, :] + c)))(theta)
+    np.testing.assert_allclose(g_tot[0], -exact[0], rtol=1e-5, atol=1e-6)
+    # a cross term (A_tot not a sum of per-agent terms) breaks it
+    cross = a_tot + 2.0 * local[:, 0] * local[:, 1]
+    g_cross = jax.grad(loss)(theta, np.repeat(cross[:, None], 2, axis=1))
+    assert not np.allclose(g_cross[0], w[0] * g_loc[0], atol=1e-3)

@@ -249,3 +249,112 @@ def test_v_step_on_collected_transitions():
     assert not np.allclose(jax.tree_util.tree_leaves(on_d.params.v)[0], jax.tree_util.tree_leaves(on_pairs.params.v)[0])
     with pytest.raises(ConfigError, match="RM_STEPS"):
         parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_STEPS=65"])      # batch 4 x 16 = 64 steps
+
+
+def test_pref_gamma_sets_the_discount_of_the_bt_logit():
+    """PREF_GAMMA=1: the BT logit is the plain sum of R over each episode; by default it is
+    sum_t GAMMA^t R_t (the paper's P_R). Checked on the Q-step's reported BT loss."""
+    import pytest
+
+    from imap_jax.config import ConfigError
+
+    env = envs.make("toy_continuous")
+    big = TOY_BASE + ["RM_OUT_SCALE=1", "GAMMA=0.8"]   # O(1) rewards and a strong discount
+    paper = IPLRewardModel(env, parse_overrides(big))
+    plain = IPLRewardModel(env, parse_overrides(big + ["PREF_GAMMA=1"]))
+    state = paper.init(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
+    p_better, valid = jnp.array([1.0, 0.0, 0.3]), jnp.array([True, True, True])
+    params = state.params
+
+    @jax.jit
+    def losses_and_rewards(params):
+        qm = (params.q, params.mixer)
+        out = [m.q_loss(qm, params.v, ep_a, ep_b, p_better, valid)[1]["rm/pref_loss"] for m in (paper, plain)]
+        rewards = [paper.implicit_rewards(params, ep.obs, ep.action, ep.next_obs, ep.global_state,
+                                          ep.next_global_state, ep.terminated)[0] for ep in (ep_a, ep_b)]
+        return out, rewards
+
+    (loss_paper, loss_plain), (r_a, r_b) = jax.device_get(losses_and_rewards(params))
+
+    def sums(r, ep, gamma):
+        return np.sum(np.where(np.asarray(ep.mask), r * gamma ** np.arange(r.shape[-1]), 0.0), axis=-1)
+
+    for loss, gamma in ((loss_paper, 0.8), (loss_plain, 1.0)):
+        expected = bt_loss(jnp.asarray(sums(r_a, ep_a, gamma) - sums(r_b, ep_b, gamma)), p_better, valid)
+        np.testing.assert_allclose(loss, expected, rtol=1e-5)
+    assert abs(float(loss_paper) - float(loss_plain)) > 1e-3
+    with pytest.raises(ConfigError, match="PREF_GAMMA"):
+        parse_overrides(TOY_BASE + ["PREF_GAMMA=1.5"])
+
+
+# -- Theorem 3.2 with the project's reward model -----------------------------------------------
+
+MDP_S, MDP_A, MDP_H, MDP_N = 5, 3, 6, 2
+
+
+def _two_agent_mdp(seed, num_traj):
+    """A 2-agent tabular MDP with a factored reward r(s, a) = r_1(s, a_1) + r_2(s, a_2), deterministic
+    transitions, uniform random actions. Agents see the one-hot state and their id; episodes of H steps.
+    `-> (EpisodeBatch [num_traj, H, ...], true discounted returns [num_traj])`."""
+    rng = np.random.default_rng(seed)
+    r_local = rng.normal(size=(MDP_N, MDP_S, MDP_A))
+    trans = rng.integers(0, MDP_S, size=(MDP_S, MDP_A, MDP_A))
+    s = np.zeros((num_traj, MDP_H + 1), int)
+    a = rng.integers(0, MDP_A, size=(num_traj, MDP_H, MDP_N))
+    s[:, 0] = rng.integers(0, MDP_S, size=num_traj)
+    for t in range(MDP_H):
+        s[:, t + 1] = trans[s[:, t], a[:, t, 0], a[:, t, 1]]
+    reward = r_local[0][s[:, :-1], a[..., 0]] + r_local[1][s[:, :-1], a[..., 1]]
+    returns = (reward * GAMMA ** np.arange(MDP_H)).sum(1)
+    onehot = np.eye(MDP_S, dtype=np.float32)[s]                               # [P, H+1, S]
+    ids = np.broadcast_to(np.eye(MDP_N, dtype=np.float32), (num_traj, MDP_H + 1, MDP_N, MDP_N))
+    obs = np.concatenate([np.repeat(onehot[:, :, None], MDP_N, axis=2), ids], axis=-1)   # [P, H+1, N, S+N]
+    batch = EpisodeBatch(
+        obs=jnp.asarray(obs[:, :-1]), action=jnp.asarray(a, jnp.int32), next_obs=jnp.asarray(obs[:, 1:]),
+        global_state=jnp.asarray(onehot[:, :-1]), next_global_state=jnp.asarray(onehot[:, 1:]),
+        terminated=jnp.zeros((num_traj, MDP_H), bool), mask=jnp.ones((num_traj, MDP_H), bool),
+        sparse_return=jnp.asarray(returns, jnp.float32), features=jnp.zeros((num_traj, 1)))
+    return batch, returns
+
+
+def test_theorem_3_2_with_the_ipl_reward_model():
+    """Trains `IPLRewardModel.update_step` itself (local q_i / v_i, linear mixer, Extreme-V, target
+    networks; the config defaults but GAMMA and a higher RM_LR) on rule-judge labels of random pairs;
+    the implicit discounted returns of HELD-OUT episodes must then order pairs like the true ones
+    and correlate with them. An untrained model (or a flipped label convention) fails."""
+    from types import SimpleNamespace
+
+    env = SimpleNamespace(num_agents=MDP_N, obs_size=MDP_S + MDP_N, num_actions=MDP_A, discrete=True,
+                          action_size=1, state_size=MDP_S)
+    cfg = parse_overrides(TOY_BASE + [f"GAMMA={GAMMA}", "RM_HIDDEN=32", "RM_LR=3e-3", "RM_V_DATA=pairs"])
+    model = IPLRewardModel(env, cfg)
+    train, train_ret = _two_agent_mdp(0, 256)
+    test, test_ret = _two_agent_mdp(0, 512)
+    test = jax.tree_util.tree_map(lambda x: x[256:], test)      # same MDP, unseen episodes
+    test_ret = test_ret[256:]
+    steps, batch = 600, 32
+
+    @jax.jit
+    def fit(key):
+        def step(state, k):
+            ij = jax.random.randint(k, (2, batch), 0, 256)
+            ep_a, ep_b = (jax.tree_util.tree_map(lambda x: x[idx], train) for idx in ij)
+            p = (ep_a.sparse_return > ep_b.sparse_return).astype(jnp.float32)
+            return model.update_step(state, ep_a, ep_b, p, jnp.ones((batch,), bool))
+
+        state, metrics = jax.lax.scan(step, model.init(key), jax.random.split(key, steps))
+        p = state.params._replace(v=state.target.v)
+        r, *_ = model.implicit_rewards(p, test.obs, test.action, test.next_obs, test.global_state,
+                                       test.next_global_state, test.terminated)
+        return discounted_sum(r, test.mask, GAMMA), metrics["rm/pref_acc"]
+
+    implicit, acc = fit(jax.random.PRNGKey(0))
+    implicit = np.asarray(implicit)
+    corr = np.corrcoef(implicit, test_ret)[0, 1]
+    i, j = np.triu_indices(len(test_ret), 1)
+    agree = np.mean(np.sign(implicit[i] - implicit[j]) == np.sign(test_ret[i] - test_ret[j]))
+    print(f"corr {corr:.3f} pair agreement {agree:.3f} train acc {float(acc[-50:].mean()):.3f}")
+    assert corr > 0.9, corr
+    assert agree > 0.85, agree
