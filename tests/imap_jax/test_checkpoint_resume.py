@@ -16,6 +16,7 @@ from imap_jax.train import Trainer
 TINY = ["NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32", "EPOCHS=2", "HIDDEN=16", "RM_HIDDEN=16",
         "RM_STEPS=2", "RM_PAIRS=4", "ENV_EPISODE_LENGTH=8", "CHUNK_ITERS=2", "CKPT_EVERY=2",
         "CKPT_KEEP=2", "SEEDS=2"]
+ALG1 = ["PREF_BUFFER=16", "STAGGER=true"]   # the preference buffer P and staggering resume bitwise too
 ITERS = 4
 STEPS_PER_ITER = 64
 KILL_AT = 2
@@ -52,7 +53,7 @@ def runs(tmp_path_factory):
     """A straight 4-iteration run, and a run killed after 2 iterations then resumed to 4."""
     root = tmp_path_factory.mktemp("runs")
     cfg = parse_overrides(["ENV=toy_continuous", "ALGO=imap", f"TOTAL_STEPS={ITERS * STEPS_PER_ITER}",
-                           f"OUT_DIR={root}"] + TINY)
+                           f"OUT_DIR={root}"] + TINY + ALG1)
     straight, killed = root / "straight", root / "killed"
     runner = host.GuardedRunner(cfg)               # one set of compiled chunks for all three runs
     host.run(cfg, straight, progress=False, runner=runner)
@@ -74,6 +75,7 @@ def test_resume_after_kill_equals_straight_run_bitwise(runs):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)          # params, optimiser, reward model, envs, keys
     np.testing.assert_array_equal(b.iteration, [ITERS, ITERS])
+    assert (b.pref.count > 0).all()                  # P is in the checkpoint, with pairs in it
     assert _rows(straight) == _rows(killed)          # appended, no duplicated or missing lines
     assert [r["iteration"] for r in _rows(killed)] == list(range(1, ITERS + 1))
     assert summary["iterations"] == ITERS
