@@ -37,6 +37,9 @@ def test_overrides_are_case_insensitive_and_typed():
     (["LR=fast"], "LR=fast is not a number"),
     (["SHARE_PARAMS=maybe"], "is not a boolean"),
     (["ENV"], "is not KEY=value"),
+    (["ADV_NORM=agents"], "ADV_NORM=agents is unknown"),
+    (["PREF_BUFFER=5"], "PREF_BUFFER=5 is smaller than the RM_STEPS*RM_PAIRS=32"),
+    (["PREF_GAMMA=0"], "PREF_GAMMA=0.0 must be in (0, 1]"),
 ])
 def test_invalid_values_fail_before_compiling_with_a_sentence(args, phrase):
     with pytest.raises(ConfigError, match=None) as err:
@@ -49,3 +52,10 @@ def test_config_is_frozen():
     with pytest.raises(Exception):
         cfg.lr = 1.0
     assert cfg.replace(lr=1e-3).lr == 1e-3
+
+
+def test_adv_norm_keeps_the_old_boolean_spellings():
+    assert parse_overrides(["ADV_NORM=true"]).adv_norm == "joint"      # the behaviour of ADV_NORM=true
+    assert parse_overrides(["ADV_NORM=false"]).adv_norm == "none"
+    assert Config(adv_norm=True).adv_norm == "joint"                   # old config.json files
+    assert parse_overrides(["ADV_NORM=per_agent"]).adv_norm == "per_agent"
