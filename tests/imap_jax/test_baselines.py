@@ -174,7 +174,7 @@ def test_paper_literal_delta_iterations_break_prop42():
             assert np.isfinite(value).all(), name
     assert _changed(state0.params.actor, state.params.actor)
     assert (metrics["rm/valid_pairs"] > 0).any() and _changed(state0.rm_state, state.rm_state)
-    assert metrics["adv/prop42_gap"][-1] > 1e-3       # n gamma != 1: the literal delta breaks Prop. 4.2
+    assert metrics["adv/prop42_gap"][-1] > 1e-3       # n = 2 agents: the literal delta breaks Prop. 4.2
 
 
 # -- adding a variant touches one place ------------------------------------------------------------------
