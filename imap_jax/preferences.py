@@ -146,31 +146,49 @@ class PrefBuffer(NamedTuple):
 
     The episodes are copied in because the tape they come from is overwritten after about one
     episode length; a pair then stays usable for as long as it is in P. Slots `[0, count)` hold
-    pairs (filled in order, then overwritten oldest first from `ptr`)."""
+    pairs (filled in order, then overwritten oldest first from `ptr`). Episodes are stored compact:
+    `obs [C, L + 1, N, O]` and `global_state [C, L + 1, S]` hold o_0, o_1, ..., o_L (the env
+    contract makes `next_obs_t == obs_{t+1}` inside an episode), `next_obs` and
+    `next_global_state` are `()`; `pref_buffer_take` rebuilds full `EpisodeBatch`es."""
 
-    a: EpisodeBatch        # [C, L, ...] first episode of each pair
-    b: EpisodeBatch        # [C, L, ...] second episode
+    a: EpisodeBatch        # [C, L, ...] first episode of each pair (compact)
+    b: EpisodeBatch        # [C, L, ...] second episode (compact)
     p_a_better: jax.Array  # [C] its label (from the judge, once)
     count: jax.Array       # [] int32 pairs held (<= C)
     ptr: jax.Array         # [] int32 next slot to write
 
 
+def compact_episodes(ep: EpisodeBatch) -> EpisodeBatch:
+    """`[K, L, ...]` -> the compact form: `obs`, `global_state` get `L + 1` rows (o_0 then every
+    reached o_{t+1}); `next_obs`, `next_global_state` become `()`."""
+    ext = lambda first, reached: jnp.concatenate([first[:, :1], reached], axis=1)  # noqa: E731
+    return ep._replace(obs=ext(ep.obs, ep.next_obs), global_state=ext(ep.global_state, ep.next_global_state),
+                       next_obs=(), next_global_state=())
+
+
+def expand_episodes(ep: EpisodeBatch) -> EpisodeBatch:
+    """Inverse of `compact_episodes` on every valid step (`obs_t = next_obs_{t-1}` within an episode)."""
+    return ep._replace(obs=ep.obs[:, :-1], next_obs=ep.obs[:, 1:],
+                       global_state=ep.global_state[:, :-1], next_global_state=ep.global_state[:, 1:])
+
+
 def pref_buffer_init(tape: EpisodeTape, index: EpisodeIndex, capacity: int, max_len: int) -> PrefBuffer:
-    """An empty P whose episode arrays have the tape's field shapes `[C, max_len, ...]`."""
-    empty = gather_episodes(tape, index, jnp.zeros((capacity,), jnp.int32), max_len)
+    """An empty P whose episode arrays have the tape's field shapes (compact, `[C, max_len (+1), ...]`)."""
+    empty = compact_episodes(gather_episodes(tape, index, jnp.zeros((capacity,), jnp.int32), max_len))
     empty = jax.tree_util.tree_map(jnp.zeros_like, empty)
     zero = jnp.zeros((), jnp.int32)
     return PrefBuffer(empty, empty, jnp.zeros((capacity,)), zero, zero)
 
 
 def pref_buffer_add(buf: PrefBuffer, ep_a: EpisodeBatch, ep_b: EpisodeBatch, p_a_better, valid) -> PrefBuffer:
-    """Append the valid pairs of `[K]` (order kept) FIFO; `K <= C` (Config checks it)."""
+    """Append the valid pairs of `[K]` (full `EpisodeBatch`es, order kept) FIFO; `K <= C` (Config checks it)."""
     capacity = buf.p_a_better.shape[0]
     order = jnp.cumsum(valid.astype(jnp.int32)) - 1
     slot = jnp.where(valid, (buf.ptr + order) % capacity, capacity)   # capacity = dropped
     put = lambda store, x: store.at[slot].set(x.astype(store.dtype), mode="drop")  # noqa: E731
     added = jnp.sum(valid.astype(jnp.int32))
-    return PrefBuffer(jax.tree_util.tree_map(put, buf.a, ep_a), jax.tree_util.tree_map(put, buf.b, ep_b),
+    return PrefBuffer(jax.tree_util.tree_map(put, buf.a, compact_episodes(ep_a)),
+                      jax.tree_util.tree_map(put, buf.b, compact_episodes(ep_b)),
                       put(buf.p_a_better, p_a_better), jnp.minimum(buf.count + added, capacity),
                       (buf.ptr + added) % capacity)
 
@@ -183,6 +201,7 @@ def pref_buffer_sample(buf: PrefBuffer, key: jax.Array, shape: Tuple[int, ...]):
 
 
 def pref_buffer_take(buf: PrefBuffer, slots: jax.Array):
-    """`(ep_a, ep_b, p_a_better)` of the pairs at `slots [P]`."""
+    """`(ep_a, ep_b, p_a_better)` of the pairs at `slots [P]`, as full `EpisodeBatch`es `[P, L, ...]`."""
     take = lambda x: x[slots]  # noqa: E731
-    return jax.tree_util.tree_map(take, buf.a), jax.tree_util.tree_map(take, buf.b), buf.p_a_better[slots]
+    return (expand_episodes(jax.tree_util.tree_map(take, buf.a)),
+            expand_episodes(jax.tree_util.tree_map(take, buf.b)), buf.p_a_better[slots])

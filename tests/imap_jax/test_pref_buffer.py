@@ -33,8 +33,8 @@ def _batch(values, length=3):
 def test_pref_buffer_is_fifo_over_valid_pairs():
     @jax.jit
     def run():
-        buf = preferences.PrefBuffer(_batch(np.zeros(5)), _batch(np.zeros(5)), jnp.zeros(5),
-                                     jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+        empty = preferences.compact_episodes(_batch(np.zeros(5)))
+        buf = preferences.PrefBuffer(empty, empty, jnp.zeros(5), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
         buf = preferences.pref_buffer_add(buf, _batch([1, 2, 3, 4]), _batch([-1, -2, -3, -4]),
                                           jnp.array([1.0, 0.0, 1.0, 0.5]), jnp.array([True, False, True, True]))
         first = buf
@@ -88,16 +88,22 @@ def test_pref_buffer_holds_labelled_episodes_and_feeds_the_q_step(trained):
     assert (metrics["rm/valid_pairs"][0][idle] > 0).all()          # ... still train the reward model from P
     assert (metrics["rm/valid_pairs"][0][total == 0] == 0).all()
     pref = jax.tree_util.tree_map(lambda x: x[0], state.pref)
+    ep_a, ep_b, p = jax.device_get(preferences.pref_buffer_take(pref, jnp.arange(12)))
     # the stored label is the rule judge's on the stored episodes' sparse returns
-    ra, rb = pref.a.sparse_return, pref.b.sparse_return
-    np.testing.assert_array_equal(pref.p_a_better, np.where(ra > rb, 1.0, np.where(ra < rb, 0.0, 0.5)))
+    ra, rb = ep_a.sparse_return, ep_b.sparse_return
+    np.testing.assert_array_equal(p, np.where(ra > rb, 1.0, np.where(ra < rb, 0.0, 0.5)))
     # the stored episodes are real episodes: toy obs carry the time fraction t / EP_LEN at step t
-    for ep in (pref.a, pref.b):
+    # (and the reached obs (t + 1) / EP_LEN), rebuilt from P's compact o_0..o_L
+    for ep in (ep_a, ep_b):
         length = ep.mask.sum(1)
         assert (length >= 1).all() and (length <= EP_LEN).all()
         t = np.broadcast_to(np.arange(EP_LEN) / EP_LEN, ep.mask.shape)
-        np.testing.assert_allclose(np.where(ep.mask, ep.obs[:, :, 0, 2], 0.0), np.where(ep.mask, t, 0.0), atol=1e-6)
-    assert not np.array_equal(pref.a.obs, pref.b.obs)
+        for obs, shift in ((ep.obs, 0.0), (ep.next_obs, 1.0 / EP_LEN)):
+            np.testing.assert_allclose(np.where(ep.mask, obs[:, :, 0, 2], 0.0), np.where(ep.mask, t + shift, 0.0),
+                                       atol=1e-6)
+        np.testing.assert_array_equal(ep.next_global_state[:, :-1], ep.global_state[:, 1:])
+    assert not np.array_equal(ep_a.obs, ep_b.obs)
+    assert pref.a.next_obs == () and pref.a.obs.shape[1] == EP_LEN + 1        # compact storage
 
 
 def test_host_judge_labels_each_pair_once(trained):
