@@ -92,6 +92,7 @@ class Config:
     tape_len: Optional[int] = None
     # preferences
     pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
+    pref_new: str = "recent"    # P's new pairs: recent (any two usable episodes, as without P) | fresh (one of this rollout)
     pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
     stagger: bool = False       # random warm-up steps per env at init: episode phases decorrelated
     judge: str = "rule"
@@ -176,6 +177,7 @@ class Config:
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
         need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
+        need(self.pref_new in ("recent", "fresh"), f"PREF_NEW={self.pref_new} is unknown; choose recent or fresh.")
         need(self.adv_norm in ADV_NORM_MODES,
              f"ADV_NORM={self.adv_norm} is unknown; choose {', '.join(ADV_NORM_MODES)}.")
         need(self.pref_gamma is None or 0.0 < self.pref_gamma <= 1.0,

@@ -105,8 +105,10 @@ class Trainer:
         copy serves every variant that shares the env (their TrainStates differ elsewhere)."""
         key, key_roll, key_pairs = jax.random.split(key, 3)
         rollout, traj = self.rollout(actor_params, rollout, key_roll)
-        # with P, each new pair has an episode of this rollout, so no pair is drawn (labelled) twice
-        fresh_after = rollout.counter - self.config.rollout_len if self.uses_pref_buffer else None
+        # PREF_NEW=fresh: each new pair for P has an episode of this rollout, so no pair is drawn
+        # (labelled) twice; recent: any two usable episodes, the same draws as without P
+        fresh = self.uses_pref_buffer and self.config.pref_new == "fresh"
+        fresh_after = rollout.counter - self.config.rollout_len if fresh else None
         pairs = preferences.sample_pairs(rollout.index, rollout.counter, self.tape_len, key_pairs,
                                          (self.config.rm_steps, self.config.rm_pairs), fresh_after)
         return rollout, key, traj, pairs

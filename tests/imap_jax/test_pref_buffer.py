@@ -15,7 +15,7 @@ from imap_jax.train import Runner, Trainer
 EP_LEN, ROLL = 16, 4          # lock step: new episodes in one iteration out of four
 BASE = ["ENV=toy_continuous", "ALGO=imap", "NUM_ENVS=4", f"ROLLOUT_LEN={ROLL}", "MINIBATCH_SIZE=16",
         "EPOCHS=1", "HIDDEN=8", "RM_HIDDEN=8", "RM_STEPS=2", "RM_PAIRS=4", f"ENV_EPISODE_LENGTH={EP_LEN}",
-        "PREF_BUFFER=12", "TIES=half"]
+        "PREF_BUFFER=12", "PREF_NEW=fresh", "TIES=half"]
 ITERS = 12
 
 
@@ -117,6 +117,8 @@ def test_pref_buffer_config_checks():
         parse_overrides(BASE + ["PREF_BUFFER=7"])              # below RM_STEPS * RM_PAIRS = 8 new pairs
     with pytest.raises(ConfigError, match="PREF_BUFFER"):
         parse_overrides(BASE + ["PREF_BUFFER=-1"])
+    with pytest.raises(ConfigError, match="PREF_NEW"):
+        parse_overrides(BASE + ["PREF_NEW=old"])
 
 
 def test_stagger_decorrelates_episode_phases():
