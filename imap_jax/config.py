@@ -92,6 +92,7 @@ class Config:
     tape_len: Optional[int] = None
     # preferences
     pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
+    #                             (0 by default: P trained worse in a short check, docs/trainer.md)
     pref_new: str = "recent"    # P's new pairs: recent (any two usable episodes, as without P) | fresh (one of this rollout)
     pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
     stagger: bool = False       # random warm-up steps per env at init: episode phases decorrelated
