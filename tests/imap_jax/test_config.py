@@ -39,6 +39,9 @@ def test_overrides_are_case_insensitive_and_typed():
     (["ENV"], "is not KEY=value"),
     (["ENV_PHYSICS=warp"], "unknown physics backend 'warp'"),
     (["ENV=hopper", "ENV_FRAME_SKIP=2"], "unknown override(s) ['frame_skip']"),
+    (["ADV_NORM=agents"], "ADV_NORM=agents is unknown"),
+    (["PREF_BUFFER=5"], "PREF_BUFFER=5 is smaller than the RM_STEPS*RM_PAIRS=32"),
+    (["PREF_GAMMA=0"], "PREF_GAMMA=0.0 must be in (0, 1]"),
 ])
 def test_invalid_values_fail_before_compiling_with_a_sentence(args, phrase):
     with pytest.raises(ConfigError, match=None) as err:
@@ -69,3 +72,10 @@ def test_config_json_names_the_physics_used_and_resume_keeps_it(tmp_path):
     explicit = parse_overrides(["ENV=swimmer", "ENV_PHYSICS=fast"])
     (tmp_path / host.CONFIG_FILE).write_text(json.dumps(host.run_record(explicit, env)))
     assert host.config_of(tmp_path).env_kwargs == {"physics": "fast"}
+
+
+def test_adv_norm_keeps_the_old_boolean_spellings():
+    assert parse_overrides(["ADV_NORM=true"]).adv_norm == "joint"      # the behaviour of ADV_NORM=true
+    assert parse_overrides(["ADV_NORM=false"]).adv_norm == "none"
+    assert Config(adv_norm=True).adv_norm == "joint"                   # old config.json files
+    assert parse_overrides(["ADV_NORM=per_agent"]).adv_norm == "per_agent"
