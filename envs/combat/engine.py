@@ -130,8 +130,121 @@ def apply_hits(health: jax.Array, shield: jax.Array, raw: jax.Array, hits: jax.A
     return health, shield
 
 
+@struct.dataclass
+class Shots:
+    """A step's attacks, ready to resolve (`U` units; `[U, U]` arrays are shooter x struck unit).
+
+    Attributes:
+      order: `[U]` int32 shooters in fire order (units that cannot fire last).
+      can_fire: `[U]` the unit fires this step if it and its target are still alive.
+      target: `[U]` global target index.
+      struck: `[U, U]` units the shot would hit (target, splash; only enemies it can hit).
+      raw: `[U, U]` damage of one hit.
+      hits: `[U]` hits per attack.
+      armor: `[U]` each unit's armor.
+      self_burst: `[U]` Banelings (burst around themselves, die doing it).
+      alive: `[U]` alive at the start of the step.
+      burst_damage: `[U, U]` damage of each Baneling's death burst on each unit.
+    """
+
+    order: jax.Array
+    can_fire: jax.Array
+    target: jax.Array
+    struck: jax.Array
+    raw: jax.Array
+    hits: jax.Array
+    armor: jax.Array
+    self_burst: jax.Array
+    alive: jax.Array
+    burst_damage: jax.Array
+
+
+def _dying(shots: Shots, health: jax.Array, burst: jax.Array) -> jax.Array:
+    """`[U]` Banelings killed (not burst) whose death burst is still to come."""
+    return shots.self_burst & shots.alive & (health <= 0) & ~burst
+
+
+def _link(shots: Shots, has_banelings: bool, carry, s):
+    """One link of the fire order: shooter `s` fires if `shots.can_fire[s]` and it and its
+    target are still alive (`s < 0`: no shot), then pending death bursts go off (one chain link).
+    `carry` = `(health, shield, hit_by, fired, burst)`, each `[U]`."""
+    health, shield, hit_by, fired, burst = carry
+    idx = jnp.arange(health.shape[0])
+    real = s >= 0
+    s = jnp.maximum(s, 0)
+    go = real & shots.can_fire[s] & (health[s] > 0) & (health[shots.target[s]] > 0)
+    mask = shots.struck[s] & go & (health > 0)
+    health, shield = apply_hits(health, shield, shots.raw[s], shots.hits[s], shots.armor, mask)
+    hit_by = hit_by | mask
+    fired = fired | (go & (idx == s))
+    if has_banelings:
+        bursts_now = go & shots.self_burst[s] & (idx == s)
+        health = jnp.where(bursts_now, 0.0, health)
+        burst = burst | bursts_now
+        dying = _dying(shots, health, burst)
+        incoming = jnp.sum(jnp.where(dying[:, None], shots.burst_damage, 0.0), axis=0)
+        hit_by = hit_by | ((incoming > 0) & (health > 0))
+        health = jnp.maximum(health - incoming, 0.0)
+        burst = burst | dying
+    return health, shield, hit_by, fired, burst
+
+
+def _links(shots: Shots, has_banelings: bool) -> jax.Array:
+    """`[L]` int32 the reference's links: the U shooters in fire order, then `BURST_FLUSH`
+    shot-less links (-1) for burst chains when the race has Banelings."""
+    if not has_banelings:
+        return shots.order
+    return jnp.concatenate([shots.order, jnp.full(BURST_FLUSH, -1, jnp.int32)])
+
+
+def resolve_shots(shots: Shots, health: jax.Array, shield: jax.Array, has_banelings: bool
+                  ) -> Tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Resolve the step's shots in fire order: `(health, shield, hit_by, fired)`, each `[U]`.
+
+    The links of `resolve_shots_sequential` in the same order, stopped as soon as every link
+    left is a no-op: after the last unit that can fire (they come first in `shots.order`) once
+    no death burst is pending. A link without a shot and without a pending burst changes
+    nothing (no mask, zero damage), so the results are the same bit for bit; under `vmap` the
+    `while_loop` runs as many links as the batch's busiest env needs instead of all U (+ 3).
+    """
+    num = health.shape[0]
+    links = _links(shots, has_banelings)
+    shooting = jnp.sum(shots.can_fire.astype(jnp.int32))
+
+    def more(state):
+        k, carry = state
+        left = k < shooting
+        if has_banelings:
+            left = left | (jnp.any(_dying(shots, carry[0], carry[4])) & (k < links.shape[0]))
+        return left
+
+    def body(state):
+        k, carry = state
+        s = jnp.where(k < shooting, links[jnp.minimum(k, links.shape[0] - 1)], -1)
+        return k + 1, _link(shots, has_banelings, carry, s)
+
+    init = (health, shield, jnp.zeros(num, bool), jnp.zeros(num, bool), jnp.zeros(num, bool))
+    _, (health, shield, hit_by, fired, _) = jax.lax.while_loop(more, body, (0, init))
+    return health, shield, hit_by, fired
+
+
+def resolve_shots_sequential(shots: Shots, health: jax.Array, shield: jax.Array,
+                             has_banelings: bool
+                             ) -> Tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The reference resolution (the semantics in the module docstring, step 2): a `lax.scan`
+    over every link, U shooters in fire order (+ `BURST_FLUSH` burst links). Same outputs as
+    `resolve_shots`."""
+    num = health.shape[0]
+    init = (health, shield, jnp.zeros(num, bool), jnp.zeros(num, bool), jnp.zeros(num, bool))
+    (health, shield, hit_by, fired, _), _ = jax.lax.scan(
+        lambda carry, s: (_link(shots, has_banelings, carry, s), None), init,
+        _links(shots, has_banelings))
+    return health, shield, hit_by, fired
+
+
 def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: int,
-               key: jax.Array, dt: float = U.STEP_SECONDS) -> Tuple[Units, jax.Array, jax.Array]:
+               key: jax.Array, dt: float = U.STEP_SECONDS, sequential: bool = False
+               ) -> Tuple[Units, jax.Array, jax.Array]:
     """Advance every unit by one env step (the order is in the module docstring).
 
     Args:
@@ -141,6 +254,8 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
       n, m: number of allies and enemies (static).
       key: PRNG key for the order of simultaneous shots.
       dt: game seconds per env step.
+      sequential: resolve the shots with the reference `resolve_shots_sequential` (same results
+        bit for bit as the default `resolve_shots`, slower; for tests and benchmarks).
     Returns:
       (units after the step, fired `[U]` bool (attacked or healed), target `[U]` int32 (-1 for
       none)).
@@ -196,32 +311,11 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
     burst_hits = (self_burst[:, None] & (dist <= splash_r[:, None]) & reaches)  # [U, U]
     burst_damage = jnp.where(burst_hits, jnp.asarray(table.damage)[t[:, None], t[None, :]], 0.0)
 
-    def shot(carry, s):
-        health, shield, hit_by, fired, burst = carry
-        real = s >= 0
-        s = jnp.maximum(s, 0)
-        go = real & can_fire[s] & (health[s] > 0) & (health[target[s]] > 0)
-        mask = struck[s] & go & (health > 0)
-        health, shield = apply_hits(health, shield, raw[s], hits[s], armor, mask)
-        hit_by = hit_by | mask
-        fired = fired | (go & (idx == s))
-        if has_banelings:
-            bursts_now = go & self_burst[s] & (idx == s)
-            health = jnp.where(bursts_now, 0.0, health)
-            burst = burst | bursts_now
-            dying = self_burst & alive & (health <= 0) & ~burst
-            incoming = jnp.sum(jnp.where(dying[:, None], burst_damage, 0.0), axis=0)
-            hit_by = hit_by | ((incoming > 0) & (health > 0))
-            health = jnp.maximum(health - incoming, 0.0)
-            burst = burst | dying
-        return (health, shield, hit_by, fired, burst), None
-
-    shooters = order.astype(jnp.int32)
-    if has_banelings:
-        shooters = jnp.concatenate([shooters, jnp.full(BURST_FLUSH, -1, jnp.int32)])
-    init = (units.health, units.shield, jnp.zeros(num, bool), jnp.zeros(num, bool),
-            jnp.zeros(num, bool))
-    (health, shield, hit_by, fired, _), _ = jax.lax.scan(shot, init, shooters)
+    shots = Shots(order=order.astype(jnp.int32), can_fire=can_fire, target=target,
+                  struck=struck, raw=raw, hits=hits, armor=armor, self_burst=self_burst,
+                  alive=alive, burst_damage=burst_damage)
+    resolve = resolve_shots_sequential if sequential else resolve_shots
+    health, shield, hit_by, fired = resolve(shots, units.health, units.shield, has_banelings)
 
     # 3. heals
     max_health = jnp.asarray(table.max_health)[t]

@@ -226,6 +226,54 @@ def test_damage_is_time_ordered_within_a_step():
     assert 0.42 <= ally_won.mean() <= 0.58          # sd 0.025 for 400 draws
 
 
+
+def random_battles(race, key, battles, n, m):
+    """`battles` random crowded states of `n` vs `m` `race` units (some dead, most badly hurt,
+    shields often 0, cooldowns often 0 or inside the step) and random actions, mostly attacks:
+    `(units, actions)` with a leading `[battles]` axis."""
+    table = U.race_table(race)
+    num = n + m
+    k = jax.random.split(key, 8)
+    t = jax.random.randint(k[0], (battles, num), 0, len(table.names))
+    max_h, max_s = jnp.asarray(table.max_health)[t], jnp.asarray(table.max_shield)[t]
+    health = jnp.ceil(max_h * jax.random.uniform(k[1], t.shape, minval=0.02, maxval=0.3))
+    health = jnp.where(jax.random.uniform(k[2], t.shape) < 0.1, 0.0, health)
+    cooldown = jnp.where(jax.random.uniform(k[3], t.shape) < 0.5, 0.0,
+                         jax.random.uniform(k[4], t.shape, maxval=2 * DT))
+    heals = jnp.asarray(table.is_healer)[t]
+    units = E.Units(pos=10 + 6 * jax.random.uniform(k[5], (battles, num, 2)), health=health,
+                    shield=max_s * jax.random.uniform(k[6], t.shape, minval=-1.0).clip(0.0),
+                    cooldown=cooldown,
+                    energy=jnp.where(heals, 20.0, 0.0), since_damage=jnp.full(t.shape, 8.0),
+                    utype=t.astype(jnp.int32))
+    actions = E.NUM_NON_TARGET + jax.random.randint(k[7], (battles, num), -1, max(n, m))
+    return units, jnp.maximum(actions, E.ACTION_STOP).astype(jnp.int32)
+
+
+@pytest.mark.parametrize("race", ["protoss", "terran", "zerg"])
+def test_fast_shot_resolution_equals_the_sequential_reference(race):
+    # resolve_shots stops after the last link that can change anything; resolve_shots_sequential
+    # runs every link. Same units, fired and targets bit for bit on crowded random battles.
+    table, n, m, battles = U.race_table(race), 5, 6, 512
+    units, actions = random_battles(race, jax.random.PRNGKey(7), battles, n, m)
+    keys = jax.random.split(jax.random.PRNGKey(8), battles)
+
+    def both(u, a, key):
+        return (E.step_units(table, u, a, n, m, key),
+                E.step_units(table, u, a, n, m, key, sequential=True))
+
+    fast, ref = jax.jit(jax.vmap(both))(units, actions, keys)
+    for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    # The battles exercise the order: units die, and some ready attackers die before firing.
+    new, fired, target = ref
+    fired, target = np.asarray(fired), np.asarray(target)
+    alive = np.asarray(units.health) > 0
+    died = alive & (np.asarray(new.health) == 0)
+    ready = (np.asarray(units.cooldown) < DT) & (target >= 0)
+    assert died.sum() > battles // 4
+    assert (died & ready & ~fired).sum() > 10
+
 # ------------------------------------------------------------------ scenario laws, env rules
 RESETS = 2000
 
