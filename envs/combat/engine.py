@@ -242,6 +242,20 @@ def resolve_shots_sequential(shots: Shots, health: jax.Array, shield: jax.Array,
     return health, shield, hit_by, fired
 
 
+def fire_order(moment: jax.Array, tie: jax.Array) -> jax.Array:
+    """`[U]` int32 unit indices sorted by `moment` `[U]`, then `tie` `[U]`, then index: the
+    permutation `jnp.lexsort((tie, moment))` gives, from `[U, U]` comparisons (no sort op)."""
+    num = moment.shape[0]
+    idx = jnp.arange(num)
+    before = ((moment[None, :] < moment[:, None])
+              | ((moment[None, :] == moment[:, None])
+                 & ((tie[None, :] < tie[:, None])
+                    | ((tie[None, :] == tie[:, None]) & (idx[None, :] < idx[:, None])))))
+    rank = jnp.sum(before, axis=1)                                  # [U] place of unit i
+    return jnp.sum(jnp.where(rank[None, :] == idx[:, None], idx[None, :], 0), axis=1
+                   ).astype(jnp.int32)
+
+
 def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: int,
                key: jax.Array, dt: float = U.STEP_SECONDS, sequential: bool = False
                ) -> Tuple[Units, jax.Array, jax.Array]:
@@ -254,8 +268,9 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
       n, m: number of allies and enemies (static).
       key: PRNG key for the order of simultaneous shots.
       dt: game seconds per env step.
-      sequential: resolve the shots with the reference `resolve_shots_sequential` (same results
-        bit for bit as the default `resolve_shots`, slower; for tests and benchmarks).
+      sequential: the reference path: fire order by `jnp.lexsort` and shots resolved by
+        `resolve_shots_sequential` (same results bit for bit as the default `fire_order` and
+        `resolve_shots`, slower; for tests).
     Returns:
       (units after the step, fired `[U]` bool (attacked or healed), target `[U]` int32 (-1 for
       none)).
@@ -294,7 +309,8 @@ def step_units(table: RaceTable, units: Units, actions: jax.Array, n: int, m: in
     ready = units.cooldown < dt
     can_fire = wants & in_reach & ready & ~heals
     moment = jnp.where(can_fire, units.cooldown, jnp.inf)
-    order = jnp.lexsort((jax.random.uniform(key, (num,)), moment))          # [U] shooters
+    tie = jax.random.uniform(key, (num,))
+    order = jnp.lexsort((tie, moment)) if sequential else fire_order(moment, tie)  # [U]
 
     enemy_of = side[:, None] != side[None, :]
     reaches = jnp.asarray(table.can_hit)[t[:, None], t[None, :]] & enemy_of   # [U, U]

@@ -265,6 +265,13 @@ def test_fast_shot_resolution_equals_the_sequential_reference(race):
     fast, ref = jax.jit(jax.vmap(both))(units, actions, keys)
     for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref)):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    # fire_order is lexsort's permutation, ties in both keys included (then by index).
+    rng = np.random.default_rng(0)
+    moment = np.where(rng.random((64, 11)) < 0.3, np.inf, rng.integers(0, 3, (64, 11)) / 4)
+    tie = rng.integers(0, 3, (64, 11)).astype(np.float32)
+    np.testing.assert_array_equal(
+        jax.vmap(E.fire_order)(jnp.asarray(moment, jnp.float32), jnp.asarray(tie)),
+        np.lexsort((tie, moment)))
     # The battles exercise the order: units die, and some ready attackers die before firing.
     new, fired, target = ref
     fired, target = np.asarray(fired), np.asarray(target)
