@@ -2,12 +2,15 @@
 
     make bench-combat                       # 512 envs, 5v5 and 10v10, ours and SMAX
     python benchmarks/bench_combat.py ENVS=512 STEPS=100 REPEATS=3 SMAX=1
+    python benchmarks/bench_combat.py SMAX=0 EXTRA=1 REF=1   # also the reference engine path
 
 Method (as REFERENCE.md section 4): B envs under `vmap`, T steps in one `lax.scan` of random
 valid actions (uniform over each agent's available actions), the built-in enemy AI acting;
 first call compiles, the best of REPEATS later calls is timed; env steps/s = B * T / seconds.
 SMAX (`HeuristicEnemySMAX`, `smacv2_{5,10}_units`) runs in the benchmark venv `.venv-bench`
-(`requirements/bench.txt`) through `benchmarks/smax_speed.py`.
+(`requirements/bench.txt`) through `benchmarks/smax_speed.py`. REF=1 also times each scenario
+with the engine's sequential reference shot resolution (`sequential_shots=True`, same results),
+the two compiled runs timed alternately so that both see the same load.
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import platform
 import re
 import subprocess
 import sys
+import time
 
 import jax
 
@@ -55,6 +59,22 @@ def bench_ours(name: str, num_envs: int, steps: int, repeats: int):
     return compile_s, num_envs * steps / best
 
 
+def bench_vs_reference(name: str, num_envs: int, steps: int, repeats: int):
+    """(compile s, env steps/s, reference env steps/s): the default engine and the sequential
+    reference (`sequential_shots=True`), timed alternately, best of `repeats` each."""
+    runs = [make_run(envs.make(name, sequential_shots=ref), num_envs, steps)
+            for ref in (False, True)]
+    compile_s, _ = time_compiled(runs[0], 0)
+    jax.block_until_ready(runs[1](jax.random.PRNGKey(0)))
+    best = [float("inf")] * 2
+    for i in range(repeats):
+        for j, run in enumerate(runs):
+            start = time.perf_counter()
+            jax.block_until_ready(run(jax.random.PRNGKey(i + 1)))
+            best[j] = min(best[j], time.perf_counter() - start)
+    return compile_s, num_envs * steps / best[0], num_envs * steps / best[1]
+
+
 def bench_smax(name: str, num_envs: int, steps: int, repeats: int):
     """Env steps/s of SMAX scenario `name` in the benchmark venv, or None if it is missing."""
     if not os.path.exists(SMAX_PYTHON):
@@ -68,7 +88,7 @@ def bench_smax(name: str, num_envs: int, steps: int, repeats: int):
 
 
 def parse_args(argv):
-    opts = {"ENVS": 512, "STEPS": 100, "REPEATS": 3, "SMAX": 1, "EXTRA": 0}
+    opts = {"ENVS": 512, "STEPS": 100, "REPEATS": 3, "SMAX": 1, "EXTRA": 0, "REF": 0}
     for arg in argv:
         key, _, value = arg.partition("=")
         if key not in opts:
@@ -83,17 +103,23 @@ def main(argv):
     print(f"machine: {platform.machine()} {os.cpu_count()} cores, {platform.system()}, "
           f"jax {jax.__version__} ({jax.default_backend()}); {b} envs x {t} steps, best of {r}")
     print(f"{'scenario':<20}{'compile s':>10}{'env steps/s':>14}{'SMAX peer':>18}"
-          f"{'SMAX steps/s':>14}{'ratio':>8}")
+          f"{'SMAX steps/s':>14}{'ratio':>8}" + (f"{'ref steps/s':>14}{'x ref':>7}"
+                                                   if opts["REF"] else ""))
     rows = [(ours, peer) for ours, peer in PAIRS]
     if opts["EXTRA"]:
         rows += [(name, None) for name in EXTRA]
     for ours, peer in rows:
-        compile_s, speed = bench_ours(ours, b, t, r)
+        if opts["REF"]:
+            compile_s, speed, ref = bench_vs_reference(ours, b, t, r)
+            ref_txt = f"{ref:>14,.0f}{speed / ref:>6.2f}x"
+        else:
+            compile_s, speed = bench_ours(ours, b, t, r)
+            ref_txt = ""
         smax = bench_smax(peer, b, t, r) if (peer and opts["SMAX"]) else None
         ratio = f"{speed / smax:.2f}x" if smax else "-"
         smax_txt = f"{smax:,.0f}" if smax else "-"
         print(f"{ours:<20}{compile_s:>10.1f}{speed:>14,.0f}{peer or '-':>18}{smax_txt:>14}"
-              f"{ratio:>8}", flush=True)
+              f"{ratio:>8}{ref_txt}", flush=True)
 
 
 if __name__ == "__main__":

@@ -81,7 +81,10 @@ class CombatEnv:
     action_size = 1
 
     def __init__(self, name: str, reward: str = "sparse", episode_length: int = EPISODE_LENGTH,
-                 p_reflect: float = scenarios.P_REFLECT, timeout_reward: float = TIMEOUT_REWARD):
+                 p_reflect: float = scenarios.P_REFLECT, timeout_reward: float = TIMEOUT_REWARD,
+                 sequential_shots: bool = False):
+        """`sequential_shots`: step with the engine's reference shot resolution (same results,
+        slower; `benchmarks/bench_combat.py REF=1` times it)."""
         if not 0.0 <= p_reflect <= 1.0:
             raise ValueError(f"p_reflect must be in [0, 1], got {p_reflect}")
         if reward not in REWARDS:
@@ -100,6 +103,7 @@ class CombatEnv:
         self.num_agents = n
         self.episode_length = int(episode_length)
         self.timeout_reward = float(timeout_reward)
+        self.sequential_shots = bool(sequential_shots)
         self.table = U.race_table(sc.race)
         self.unit_type_names = F.RACE_UNITS[sc.race]
         self.num_types = len(self.unit_type_names)
@@ -311,7 +315,8 @@ class CombatEnv:
         joint = jnp.concatenate([actions, self.enemy_actions(internal)])
         key_step, key_next = jax.random.split(internal.key)
         units, fired, target = E.step_units(self.table, internal.units, joint,
-                                            self.num_allies, self.num_enemies, key_step)
+                                            self.num_allies, self.num_enemies, key_step,
+                                            sequential=self.sequential_shots)
         won, lost, terminated = self.outcome(units)
         nxt = Internal(units=units, last_actions=joint, fired=fired, target=target,
                        steps=internal.steps + 1, key=key_next)
