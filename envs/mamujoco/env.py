@@ -24,7 +24,7 @@ import numpy as np
 from flax import struct
 
 from envs.core import EnvState, agent_ids, select_tree, unknown_name, update_episode_metrics
-from envs.mamujoco.native import NativeData, NativePhysics, NativePhysicsState
+from envs.mamujoco.native import NativePhysics, NativePhysicsState
 from envs.mamujoco.partitions import action_slots, agent_slots, padded_index, slot_index
 from envs.mamujoco.quiet import import_mjx, model_from_xml_path
 from envs.mamujoco.tasks import REACHER_FINGERTIP_BODY, REACHER_TARGET_BODY, Task
@@ -84,7 +84,7 @@ def load_model(task: Task, physics: str) -> mujoco.MjModel:
 
 
 class MaMuJoCoEnv:
-    """A MaMuJoCo task on MJX. Build with `envs.mamujoco.make(name, **overrides)`.
+    """A MaMuJoCo task on native MuJoCo or MJX. Build with `envs.mamujoco.make(name, **overrides)`.
 
     Static attributes follow `envs.core.Env`; in addition `model` (MjModel), `mjx_model`,
     `partition`, `agent_obsk`, `reward_mode`, `physics` (resolved: "native" or an MJX preset,
@@ -111,7 +111,7 @@ class MaMuJoCoEnv:
 
         self.model = load_model(task, physics)
         self.mjx_model = mjx.put_model(self.model)
-        self.native = (NativePhysics(load_model(task, NATIVE), task.frame_skip, task.needs_kinematics)
+        self.native = (NativePhysics(self.model, task.frame_skip, task.needs_kinematics)
                        if self.physics == NATIVE else None)
         self.dt = float(self.model.opt.timestep * task.frame_skip)
         self._data0 = mjx.make_data(self.mjx_model).replace(time=jnp.zeros((), jnp.float32))

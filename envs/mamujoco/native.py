@@ -108,7 +108,7 @@ class NativePhysics:
                  nthread: int | None = None):
         if sys.byteorder != "little":
             raise RuntimeError("physics='native' carries float64 bits as little-endian words")
-        self.model = _copy_model(model)
+        self.model = copy.deepcopy(model)
         self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
         self.frame_skip, self.needs_xpos = int(frame_skip), bool(needs_xpos)
         self.nthread = int(nthread or available_threads())
@@ -211,7 +211,3 @@ class NativePhysics:
 def _span(component: Tuple[int, int]) -> Tuple[int, int]:
     start, size = component
     return start, start + size
-
-
-def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
-    return copy.deepcopy(model)
