@@ -238,6 +238,10 @@ def _convert(text: str, default: Any, name: str) -> Any:
         if "float" in hint:
             return float(text)
     except ValueError:
+        if default is None:   # a per-family default: show a number, and how to ask for the default
+            example = FAMILY_DEFAULTS["continuous"].get(name, 128)
+            raise ConfigError(f"{name.upper()}={text} is not a number; give e.g. {name.upper()}={example}, "
+                              f"or {name.upper()}=none for the default.") from None
         raise ConfigError(f"{name.upper()}={text} is not a number; give e.g. {name.upper()}={default}.") from None
     return text.strip()
 
