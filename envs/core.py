@@ -37,6 +37,9 @@ import jax.numpy as jnp
 from flax import struct
 
 
+ACTION_BOUND = 1.0  # continuous actions lie in [-1, 1] (every MaMuJoCo actuator's control range)
+
+
 @struct.dataclass
 class EnvState:
     """State of one environment. Shapes are for a single env; vmap adds a leading batch axis.

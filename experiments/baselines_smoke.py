@@ -29,7 +29,7 @@ import numpy as np
 
 from imap_jax import algorithms
 from imap_jax.config import parse_overrides
-from imap_jax.rollout import ACTION_BOUND
+from envs.core import ACTION_BOUND
 from imap_jax.train import Runner
 
 DEFAULT_ENVS = ("halfcheetah_2x3", "protoss_5_vs_5")

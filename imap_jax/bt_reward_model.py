@@ -31,9 +31,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs.core import ACTION_BOUND
 from imap_jax import networks
 from imap_jax.reward_model import MIN_DENOM, RewardOut, bt_loss
-from imap_jax.rollout import ACTION_BOUND, EpisodeBatch, Transition
+from imap_jax.rollout import EpisodeBatch, Transition
 
 ENSEMBLE_SIZE = 3  # BPref's default `ensemble_size`
 

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.core import ACTION_BOUND
 from imap_jax.checkpoint import Checkpointer
-from imap_jax.rollout import ACTION_BOUND
 
 DEFAULT_EPISODES = 10
 WON_KEY = "won"

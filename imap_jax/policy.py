@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from envs.core import ACTION_BOUND
 from imap_jax import networks
 from imap_jax.checkpoint import ACTOR_FILE, load_actor
-from imap_jax.rollout import ACTION_BOUND
 
 
 def policy_network(config, env) -> networks.Policy:

@@ -45,8 +45,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs.core import ACTION_BOUND
 from imap_jax import networks
-from imap_jax.rollout import ACTION_BOUND, EpisodeBatch, Transition
+from imap_jax.rollout import EpisodeBatch, Transition
 
 MIN_DENOM = 1.0
 

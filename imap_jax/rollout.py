@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-ACTION_BOUND = 1.0  # continuous actions are clipped to [-1, 1] before env.step (MaMuJoCo bounds)
+from envs.core import ACTION_BOUND  # continuous actions are clipped to [-1, 1] before env.step
 
 
 class Transition(NamedTuple):
