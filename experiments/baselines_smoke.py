@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.core import ACTION_BOUND
 from imap_jax import algorithms
 from imap_jax.config import parse_overrides
-from envs.core import ACTION_BOUND
 from imap_jax.train import Runner
 
 DEFAULT_ENVS = ("halfcheetah_2x3", "protoss_5_vs_5")
