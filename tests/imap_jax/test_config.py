@@ -1,4 +1,6 @@
 """Config: overrides, family defaults, derived values, and validation errors that say what to change."""
+import dataclasses
+
 import pytest
 
 from imap_jax.config import Config, ConfigError, parse_overrides
@@ -52,7 +54,7 @@ def test_invalid_values_fail_before_compiling_with_a_sentence(args, phrase):
 
 def test_config_is_frozen():
     cfg = Config(env="toy_continuous")
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.lr = 1.0
     assert cfg.replace(lr=1e-3).lr == 1e-3
 

@@ -46,7 +46,10 @@ def test_imap_iterations_on_toy_continuous(continuous):
     for m in history:
         assert all(np.isfinite(v) for k, v in m.items() if k not in ("train/episode_return", "train/episode_length"))
     assert sum(m["train/episodes"] for m in history) >= 8          # 8-step episodes, 64 steps per iteration
-    assert history[-1]["rm/valid_pairs"] > 0 and history[-1]["rm/pref_loss"] > 0
+    labelled = [m for m in history if m["rm/valid_pairs"] > 0]
+    assert labelled and history[-1]["rm/valid_pairs"] > 0
+    # implicit rewards start near 0 (RM_OUT_SCALE), so the first BT loss on labelled pairs is ~log 2
+    assert abs(labelled[0]["rm/pref_loss"] - np.log(2.0)) < 0.05, labelled[0]["rm/pref_loss"]
     assert history[-1]["adv/prop42_gap"] < 1e-3                   # exact local delta, linear mixer
     assert _changed(state0.params.actor, state.params.actor)
     assert _changed(state0.rm_state.params.q, state.rm_state.params.q)
