@@ -118,10 +118,10 @@ class NativePhysics:
         if any(start != sum(n for _, n in spans[:i]) for i, (start, _) in enumerate(spans)):
             raise RuntimeError(f"unexpected MuJoCo state-row layout {spans}")
         self.row_size = sum(n for _, n in spans)           # float64 entries carried
-        self.qpos_slice = slice(*_span(offsets[int(_S.mjSTATE_QPOS)]))
-        self.qvel_slice = slice(*_span(offsets[int(_S.mjSTATE_QVEL)]))
-        self.warm_slice = slice(*_span(offsets[int(_S.mjSTATE_WARMSTART)]))
-        self.ctrl_slice = slice(*_span(probe._component(_S.mjSTATE_CTRL)))
+        self.qpos_slice = _slice(offsets[int(_S.mjSTATE_QPOS)])
+        self.qvel_slice = _slice(offsets[int(_S.mjSTATE_QVEL)])
+        self.warm_slice = _slice(offsets[int(_S.mjSTATE_WARMSTART)])
+        self.ctrl_slice = _slice(probe._component(_S.mjSTATE_CTRL))
         if mujoco.mj_stateSize(self.model, int(_S.mjSTATE_PLUGIN)):
             raise NotImplementedError("physics='native' does not carry engine-plugin state")
         self.nq, self.nv, self.nu, self.nbody = (self.model.nq, self.model.nv, self.model.nu,
@@ -144,7 +144,7 @@ class NativePhysics:
         return f64_bits(flat).reshape(-1)
 
     def rows_of_f64(self, qpos: np.ndarray, qvel: np.ndarray,
-                    warmstart: np.ndarray | None = None, time: np.ndarray | None = None) -> np.ndarray:
+                    warmstart: np.ndarray | None = None) -> np.ndarray:
         """Host side, exact: `[..., 2 * row_size]` uint32 rows of float64 states `[..., nq]`,
         `[..., nv]` (e.g. a reference simulator's), to place in `NativePhysicsState.rows`."""
         qpos = np.asarray(qpos, np.float64)
@@ -154,8 +154,6 @@ class NativePhysics:
         flat[..., self.qvel_slice] = np.asarray(qvel, np.float64)
         if warmstart is not None:
             flat[..., self.warm_slice] = np.asarray(warmstart, np.float64)
-        if time is not None:
-            flat[..., 0] = time
         return np.ascontiguousarray(flat).view(np.uint32)
 
     # ------------------------------------------------------------------ stepping
@@ -208,6 +206,7 @@ class NativePhysics:
                 qvel.reshape(lead + (self.nv,)), xpos.reshape(lead + xpos.shape[1:]))
 
 
-def _span(component: Tuple[int, int]) -> Tuple[int, int]:
+def _slice(component: Tuple[int, int]) -> slice:
+    """A `(start, size)` state component as a slice of the row."""
     start, size = component
-    return start, start + size
+    return slice(start, start + size)
