@@ -26,12 +26,15 @@ which would make the check zero for any local rewards).
 """
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 
 
 def gae(delta: jax.Array, episode_end: jax.Array, gamma: float, lam: float) -> jax.Array:
     """Reverse-scan GAE. `delta [T, ...]`, `episode_end [T, ...]` (bool) -> `A [T, ...]`."""
+    chex.assert_equal_rank([delta, episode_end])
+    chex.assert_equal_shape_prefix([delta, episode_end], 1)
     decay = gamma * lam * (1.0 - episode_end.astype(delta.dtype))
 
     def back(carry, xs):
@@ -45,6 +48,7 @@ def gae(delta: jax.Array, episode_end: jax.Array, gamma: float, lam: float) -> j
 
 def global_delta(reward, value, next_value, terminated, gamma: float):
     """`D_t = R_t + gamma (1 - d_t) V'_t - V_t`. All `[T, E]`."""
+    chex.assert_equal_shape([reward, value, next_value, terminated])
     return reward + gamma * (1.0 - terminated.astype(reward.dtype)) * next_value - value
 
 
@@ -54,6 +58,10 @@ def local_delta(local_reward, weights, value, next_value, terminated, gamma: flo
     mode 'exact': `r_i + (gamma (1-d) V' - V) / (n w_i)`;
     mode 'paper': `r_i + (gamma / w_i) ((1-d) V' - V)` (the paper's formula as written).
     """
+    chex.assert_equal_shape([local_reward, weights])
+    chex.assert_equal_shape([value, next_value, terminated])
+    chex.assert_equal_shape_prefix([local_reward, value], value.ndim)
+    chex.assert_rank(local_reward, value.ndim + 1)
     n = local_reward.shape[-1]
     not_term = 1.0 - terminated.astype(local_reward.dtype)
     if mode == "exact":

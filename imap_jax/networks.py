@@ -18,18 +18,22 @@ own weights (`nn.vmap` over the agent axis).
   State-dependent weights BREAK the decomposition of R into local rewards: `Q_tot(s,a) - gamma
   V_tot(s')` mixes q at `s` and v at `s'` with different weights, so `sum_i w_i r_i + const` is
   no longer R and Proposition 4.2 holds only approximately.
+
+The actors' distributions are distrax's (`gaussian`, `categorical`): a diagonal `Normal` over the
+padded `[N, A]` action vector whose log-density and entropy are summed over each agent's own
+entries, and a `Categorical` over the masked logits.
 """
 from __future__ import annotations
 
 from typing import Callable, Optional, Sequence, Tuple
 
+import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 MASKED_LOGIT = -1e9
-LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 def _orth(scale: float):
@@ -267,29 +271,36 @@ def mix(weights: Tuple[jax.Array, jax.Array], values: jax.Array) -> jax.Array:
 
 # -- action distributions ---------------------------------------------------------------------
 
+def gaussian(mean, log_std) -> distrax.Normal:
+    """The diagonal Gaussian of every agent's padded action vector: batch shape `[N, A]`."""
+    return distrax.Normal(mean, jnp.exp(log_std))
+
+
+def categorical(logits) -> distrax.Categorical:
+    """Every agent's categorical over its (masked) logits `[N, K]`: batch shape `[N]`."""
+    return distrax.Categorical(logits=logits)
+
+
 def gaussian_log_prob(mean, log_std, action, action_mask):
     """Per-agent log-density over the agent's own action entries. `[N, A]` x3, mask `[N, A]` -> `[N]`."""
-    z = (action - mean) * jnp.exp(-log_std)
-    per_dim = -0.5 * (z * z + LOG_2PI) - log_std
+    per_dim = gaussian(mean, log_std).log_prob(action)
     return jnp.sum(jnp.where(action_mask, per_dim, 0.0), axis=-1)
 
 
 def gaussian_entropy(log_std, action_mask):
     """Per-agent entropy of the diagonal Gaussian over its own entries. `[N, A]` -> `[N]`."""
-    per_dim = 0.5 * (1.0 + LOG_2PI) + log_std
+    per_dim = gaussian(jnp.zeros_like(log_std), log_std).entropy()
     return jnp.sum(jnp.where(action_mask, per_dim, 0.0), axis=-1)
 
 
 def categorical_log_prob(logits, action):
     """`logits [N, K], action [N] int -> [N]`."""
-    logp = jax.nn.log_softmax(logits, axis=-1)
-    return jnp.take_along_axis(logp, action[:, None], axis=-1)[:, 0]
+    return categorical(logits).log_prob(action)
 
 
 def categorical_entropy(logits):
     """`logits [N, K] -> [N]` (masked actions carry ~0 probability)."""
-    logp = jax.nn.log_softmax(logits, axis=-1)
-    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+    return categorical(logits).entropy()
 
 
 def action_mask_for(action_sizes: Sequence[int], action_size: int) -> np.ndarray:
@@ -366,10 +377,10 @@ class Policy:
 
     def _sample_from(self, dist, key):
         if self.discrete:
-            action = jax.random.categorical(key, dist, axis=-1).astype(jnp.int32)
+            action = categorical(dist).sample(seed=key)
             return action, categorical_log_prob(dist, action)
         mean, log_std = dist
-        action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        action = gaussian(mean, log_std).sample(seed=key)
         return action, gaussian_log_prob(mean, log_std, action, self.action_mask)
 
     def _log_prob_entropy_of(self, dist, action):

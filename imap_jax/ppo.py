@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from typing import Any, Callable, Dict, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -111,6 +112,7 @@ class PPOBatch(NamedTuple):
 
 def clipped_surrogate(log_prob, log_prob_old, advantage, clip_eps: float):
     """Per-sample, per-agent PPO objective (to maximise). All `[..., N]`."""
+    chex.assert_equal_shape([log_prob, log_prob_old, advantage])
     ratio = jnp.exp(log_prob - log_prob_old)
     clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
     return jnp.minimum(ratio * advantage, clipped * advantage), ratio
@@ -118,6 +120,8 @@ def clipped_surrogate(log_prob, log_prob_old, advantage, clip_eps: float):
 
 def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, config):
     """`-mean_t sum_i (surrogate_i + ent_coef H_i)`; returns `(loss, metrics)`."""
+    chex.assert_rank(log_prob, 2)
+    chex.assert_equal_shape([log_prob, entropy, batch.log_prob, batch.advantage])
     surr, ratio = clipped_surrogate(log_prob, batch.log_prob, batch.advantage, config.clip_eps)
     loss = -jnp.mean(jnp.sum(surr + config.ent_coef * entropy, axis=-1))
     log_ratio = log_prob - batch.log_prob
@@ -139,6 +143,8 @@ READS_Q_MINUS_V = frozenset({"awbc"})
 
 def value_loss(value, value_old, target, clip: float):
     """Clipped value loss in normalised space. All `[B]`."""
+    chex.assert_rank(value, 1)
+    chex.assert_equal_shape([value, value_old, target])
     value_clipped = value_old + jnp.clip(value - value_old, -clip, clip)
     return 0.5 * jnp.mean(jnp.maximum((value - target) ** 2, (value_clipped - target) ** 2))
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from typing import Dict, NamedTuple, Optional
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -77,24 +78,29 @@ class IPLState(NamedTuple):
 
 def discounted_sum(x: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
     """`sum_t gamma^t x_t` over valid steps. `x, mask [..., L] -> [...]`."""
+    chex.assert_equal_shape([x, mask])
     disc = gamma ** jnp.arange(x.shape[-1], dtype=jnp.float32)
     return jnp.sum(jnp.where(mask, x * disc, 0.0), axis=-1)
 
 
 def bt_loss(logit: jax.Array, p_a_better: jax.Array, valid: jax.Array) -> jax.Array:
     """Bradley-Terry cross-entropy, mean over valid pairs. `logit = S(a) - S(b)`, all `[P]`."""
+    chex.assert_rank(logit, 1)
+    chex.assert_equal_shape([logit, p_a_better, valid])
     nll = -(p_a_better * jax.nn.log_sigmoid(logit) + (1.0 - p_a_better) * jax.nn.log_sigmoid(-logit))
     return jnp.sum(jnp.where(valid, nll, 0.0)) / jnp.maximum(jnp.sum(valid), MIN_DENOM)
 
 
 def chi2_penalty(reward: jax.Array, mask: jax.Array, coef: float) -> jax.Array:
     """`coef * mean(R^2)` over valid steps (minus the concave regulariser phi)."""
+    chex.assert_equal_shape([reward, mask])
     return coef * jnp.sum(jnp.where(mask, reward ** 2, 0.0)) / jnp.maximum(jnp.sum(mask), MIN_DENOM)
 
 
 def extreme_v_loss(q_tot: jax.Array, v_tot: jax.Array, mask: jax.Array, beta: float,
                    clip: float) -> jax.Array:
     """Max-normalised Gumbel regression loss on V (q is treated as a constant). All `[...]`."""
+    chex.assert_equal_shape([q_tot, v_tot, mask])
     z = (jax.lax.stop_gradient(q_tot) - v_tot) / beta
     z = jnp.minimum(z, clip)
     max_z = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(mask, z, -jnp.inf)), -1.0))

@@ -1,26 +1,61 @@
 """PPO pieces against hand-computed values, and Proposition 4.3 with jax.grad."""
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imap_jax import ppo
+from imap_jax import networks, ppo
 
 
-def test_clipped_surrogate_hand_computed():
-    logp_old = jnp.zeros(4)
-    logp = jnp.log(jnp.array([1.5, 0.5, 1.1, 0.7]))
-    adv = jnp.array([1.0, -1.0, 2.0, 1.0])
-    surr, _ = ppo.clipped_surrogate(logp, logp_old, adv, 0.2)
-    np.testing.assert_allclose(surr, [1.2, -0.8, 2.2, 0.7], rtol=1e-5)
+class LossesJittedAndNot(chex.TestCase):
+    """The losses and the policies' distributions, traced under jit and run eagerly."""
 
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_clipped_surrogate_hand_computed(self):
+        logp_old = jnp.zeros(4)
+        logp = jnp.log(jnp.array([1.5, 0.5, 1.1, 0.7]))
+        adv = jnp.array([1.0, -1.0, 2.0, 1.0])
+        surr, _ = self.variant(ppo.clipped_surrogate, static_argnums=3)(logp, logp_old, adv, 0.2)
+        np.testing.assert_allclose(surr, [1.2, -0.8, 2.2, 0.7], rtol=1e-5)
 
-def test_value_loss_hand_computed():
-    value, old, target = jnp.array([1.0, 0.0]), jnp.array([0.0, 0.0]), jnp.array([0.0, 1.0])
-    # sample 0: unclipped err 1, clipped value 0.2 -> err 0.04; max = 1. sample 1: err 1 both ways.
-    np.testing.assert_allclose(ppo.value_loss(value, old, target, 0.2), 0.5 * (1.0 + 1.0) / 2, rtol=1e-6)
-    value = jnp.array([0.5, 0.0])
-    target = jnp.array([1.0, 0.0])  # clipped prediction 0.2 is further from the target: (0.8)^2
-    np.testing.assert_allclose(ppo.value_loss(value, old, target, 0.2), 0.5 * (0.64 + 0.0) / 2, rtol=1e-5)
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_value_loss_hand_computed(self):
+        loss = self.variant(ppo.value_loss, static_argnums=3)
+        value, old, target = jnp.array([1.0, 0.0]), jnp.array([0.0, 0.0]), jnp.array([0.0, 1.0])
+        # sample 0: unclipped err 1, clipped value 0.2 -> err 0.04; max = 1. sample 1: err 1 both ways.
+        np.testing.assert_allclose(loss(value, old, target, 0.2), 0.5 * (1.0 + 1.0) / 2, rtol=1e-6)
+        value = jnp.array([0.5, 0.0])
+        target = jnp.array([1.0, 0.0])  # clipped prediction 0.2 is further from the target: (0.8)^2
+        np.testing.assert_allclose(loss(value, old, target, 0.2), 0.5 * (0.64 + 0.0) / 2, rtol=1e-5)
+
+    def test_losses_reject_mismatched_shapes(self):
+        with self.assertRaises(AssertionError):   # a [B] advantage against [B, N] log-probs
+            ppo.clipped_surrogate(jnp.zeros((4, 2)), jnp.zeros((4, 2)), jnp.zeros(4), 0.2)
+        with self.assertRaises(AssertionError):
+            ppo.value_loss(jnp.zeros((4, 1)), jnp.zeros((4, 1)), jnp.zeros((4, 1)), 0.2)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_gaussian_log_prob_and_entropy_match_the_closed_form_on_owned_entries(self):
+        rng = np.random.default_rng(0)
+        mean, log_std, action = (rng.normal(size=(3, 4)).astype(np.float32) for _ in range(3))
+        mask = networks.action_mask_for([4, 2, 1], 4)
+        logp, ent = self.variant(lambda m, s, a: (networks.gaussian_log_prob(m, s, a, mask),
+                                                  networks.gaussian_entropy(s, mask)))(mean, log_std, action)
+        z = (action - mean) / np.exp(log_std)
+        per_dim = -0.5 * z ** 2 - 0.5 * np.log(2 * np.pi) - log_std
+        np.testing.assert_allclose(logp, np.where(mask, per_dim, 0).sum(-1), rtol=1e-5, atol=1e-5)
+        per_dim = 0.5 + 0.5 * np.log(2 * np.pi) + log_std
+        np.testing.assert_allclose(ent, np.where(mask, per_dim, 0).sum(-1), rtol=1e-5, atol=1e-5)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_categorical_log_prob_and_entropy_ignore_masked_actions(self):
+        logits = jnp.array([[0.0, 1.0, 2.0], [3.0, networks.MASKED_LOGIT, 3.0]])
+        action = jnp.array([2, 0], jnp.int32)
+        logp, ent = self.variant(lambda l, a: (networks.categorical_log_prob(l, a),
+                                               networks.categorical_entropy(l)))(logits, action)
+        p0 = np.exp([0.0, 1.0, 2.0]) / np.exp([0.0, 1.0, 2.0]).sum()
+        np.testing.assert_allclose(logp, [np.log(p0[2]), np.log(0.5)], rtol=1e-6)
+        np.testing.assert_allclose(ent, [-(p0 * np.log(p0)).sum(), np.log(2.0)], rtol=1e-6)
 
 
 def test_value_norm_running_statistics_match_numpy():

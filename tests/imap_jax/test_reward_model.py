@@ -2,6 +2,7 @@
 Theorem 3.2 on a small synthetic MDP with Bradley-Terry (Gumbel-noise) preferences."""
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,32 +18,46 @@ def _log_sigmoid(x):
     return -np.log1p(np.exp(-x))
 
 
-def test_bt_loss_hand_computed_and_label_convention():
-    logit = jnp.array([0.0, 2.0, -1.0])
-    p = jnp.array([1.0, 0.5, 0.0])
-    valid = jnp.array([True, True, False])
-    expected = (np.log(2.0) - 0.5 * (_log_sigmoid(2.0) + _log_sigmoid(-2.0))) / 2
-    np.testing.assert_allclose(bt_loss(logit, p, valid), expected, rtol=1e-6)
-    # p_a_better = 1 means the FIRST episode is preferred: a larger S(a) - S(b) lowers the loss
-    ok = jnp.array([True])
-    assert bt_loss(jnp.array([3.0]), jnp.array([1.0]), ok) < bt_loss(jnp.array([-3.0]), jnp.array([1.0]), ok)
-    assert bt_loss(jnp.array([3.0]), jnp.array([0.0]), ok) > np.log(2.0)
+class LossesJittedAndNot(chex.TestCase):
+    """The IPL losses against hand-computed values, traced under jit and run eagerly."""
 
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_bt_loss_hand_computed_and_label_convention(self):
+        loss = self.variant(bt_loss)
+        logit = jnp.array([0.0, 2.0, -1.0])
+        p = jnp.array([1.0, 0.5, 0.0])
+        valid = jnp.array([True, True, False])
+        expected = (np.log(2.0) - 0.5 * (_log_sigmoid(2.0) + _log_sigmoid(-2.0))) / 2
+        np.testing.assert_allclose(loss(logit, p, valid), expected, rtol=1e-6)
+        # p_a_better = 1 means the FIRST episode is preferred: a larger S(a) - S(b) lowers the loss
+        ok = jnp.array([True])
+        assert loss(jnp.array([3.0]), jnp.array([1.0]), ok) < loss(jnp.array([-3.0]), jnp.array([1.0]), ok)
+        assert loss(jnp.array([3.0]), jnp.array([0.0]), ok) > np.log(2.0)
 
-def test_discounted_sum_and_chi2_hand_computed():
-    x = jnp.array([[1.0, 2.0, 3.0, 4.0]])
-    mask = jnp.array([[True, True, True, False]])
-    np.testing.assert_allclose(discounted_sum(x, mask, 0.5), [1.0 + 1.0 + 0.75], rtol=1e-6)
-    np.testing.assert_allclose(chi2_penalty(x, mask, 0.5), 0.5 * (1 + 4 + 9) / 3, rtol=1e-6)
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_discounted_sum_and_chi2_hand_computed(self):
+        x = jnp.array([[1.0, 2.0, 3.0, 4.0]])
+        mask = jnp.array([[True, True, True, False]])
+        np.testing.assert_allclose(self.variant(discounted_sum, static_argnums=2)(x, mask, 0.5),
+                                   [1.0 + 1.0 + 0.75], rtol=1e-6)
+        np.testing.assert_allclose(self.variant(chi2_penalty, static_argnums=2)(x, mask, 0.5),
+                                   0.5 * (1 + 4 + 9) / 3, rtol=1e-6)
 
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_extreme_v_loss_hand_computed(self):
+        loss = self.variant(extreme_v_loss, static_argnames=("beta", "clip"))
+        q, v = jnp.array([1.0, 0.0]), jnp.zeros(2)
+        got = loss(q, v, jnp.array([True, True]), beta=1.0, clip=7.0)
+        np.testing.assert_allclose(got, (1.0 - 2.0 / np.e) / 2, rtol=1e-6)
+        # the clip caps z = (q - v) / beta
+        clipped = loss(jnp.array([100.0]), jnp.zeros(1), jnp.array([True]), beta=1.0, clip=2.0)
+        np.testing.assert_allclose(clipped, 1.0 - 2.0 * np.exp(-2.0) - np.exp(-2.0), rtol=1e-5)
 
-def test_extreme_v_loss_hand_computed():
-    q, v = jnp.array([1.0, 0.0]), jnp.zeros(2)
-    got = extreme_v_loss(q, v, jnp.array([True, True]), beta=1.0, clip=7.0)
-    np.testing.assert_allclose(got, (1.0 - 2.0 / np.e) / 2, rtol=1e-6)
-    # the clip caps z = (q - v) / beta
-    clipped = extreme_v_loss(jnp.array([100.0]), jnp.zeros(1), jnp.array([True]), beta=1.0, clip=2.0)
-    np.testing.assert_allclose(clipped, 1.0 - 2.0 * np.exp(-2.0) - np.exp(-2.0), rtol=1e-5)
+    def test_losses_reject_mismatched_shapes(self):
+        with self.assertRaises(AssertionError):   # labels of 3 pairs against 2 logits
+            bt_loss(jnp.zeros(2), jnp.zeros(3), jnp.ones(3, bool))
+        with self.assertRaises(AssertionError):   # a step mask that does not cover the episode
+            discounted_sum(jnp.zeros((2, 5)), jnp.ones((2, 4), bool), 0.9)
 
 
 def test_extreme_v_minimiser_is_beta_logmeanexp():
