@@ -15,6 +15,7 @@ says what to change. Keys prefixed `ENV_` are passed to
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Sequence, Tuple
 
@@ -99,6 +100,13 @@ class Config:
     judge: str = "rule"
     ties: str = "drop"
     split_update: bool = False
+    # JUDGE=llm (imap_jax/judges/llm.py): a key left at None takes the environment variable of the
+    # same name, else the judge's default, here, once; config.json keeps it, so RESUME asks the same judge
+    llm_url: Optional[str] = None          # OpenAI-compatible server, e.g. http://127.0.0.1:8000
+    llm_model: Optional[str] = None        # the model name it serves (part of the cache key)
+    llm_cache: Optional[str] = None        # JSON-lines answer cache, default <OUT_DIR>/llm_judge_cache.jsonl; off: memory only
+    llm_concurrency: Optional[int] = None  # requests in flight (default 8)
+    llm_timeout_s: Optional[float] = None  # per request (default 30)
     # host loop
     chunk_iters: int = 10
     out_dir: str = "runs"
@@ -127,12 +135,14 @@ class Config:
                 set_(key, value)
         set_("batch_size", self.num_envs * self.rollout_len)
         set_("adv_norm", ADV_NORM_ALIASES.get(str(self.adv_norm).lower(), self.adv_norm))
+        self._fill_llm_settings(set_)
         self._validate()
         set_("num_minibatches", self.batch_size // self.minibatch_size)
         set_("num_iterations", self.total_steps // self.batch_size)
 
     def _validate(self) -> None:
-        from imap_jax import algorithms, preferences  # registries; imported late (cycle-free)
+        from imap_jax import algorithms  # registries, imported late (cycle-free)
+        from imap_jax.judges import registry
 
         def need(ok: bool, message: str):
             if not ok:
@@ -140,8 +150,8 @@ class Config:
 
         need(self.algo in algorithms.VARIANTS,
              f"ALGO={self.algo} is unknown; choose one of {', '.join(sorted(algorithms.VARIANTS))}.")
-        need(self.judge in preferences.judge_names(),
-             f"JUDGE={self.judge} is unknown; choose one of {', '.join(preferences.judge_names())}.")
+        need(self.judge in registry.judge_names(),
+             f"JUDGE={self.judge} is unknown; choose one of {', '.join(registry.judge_names())}.")
         for key in ("seeds", "num_envs", "rollout_len", "epochs", "minibatch_size", "hidden",
                     "gru_hidden", "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every",
                     "ckpt_keep"):
@@ -196,6 +206,32 @@ class Config:
         for size_key in ("buffer_episodes", "tape_len"):
             value = getattr(self, size_key)
             need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")
+
+    def _fill_llm_settings(self, set_) -> None:
+        """JUDGE=llm: each LLM_* key left at None takes `$LLM_*`, else the judge's default
+        (`llm.SETTINGS`); then every LLM_* key set is checked, whatever the judge."""
+        if self.judge == "llm":
+            from imap_jax.judges import llm
+
+            for key, (variable, default) in llm.SETTINGS.items():
+                text = os.environ.get(variable, "").strip()
+                if getattr(self, key) is None:
+                    try:
+                        value = _convert(text, default, key) if text else None
+                    except ConfigError as err:
+                        raise ConfigError(f"the environment variable {err}") from None
+                    set_(key, default if value is None else value)
+            if self.llm_cache is None:
+                set_("llm_cache", os.path.join(self.out_dir, llm.CACHE_FILE))
+        for key, ok, rule in (
+                ("llm_url", lambda v: v.startswith(("http://", "https://")), "must start with http:// or https://"),
+                ("llm_model", bool, "must name a model"),
+                ("llm_cache", bool, "must be a file path"),
+                ("llm_concurrency", lambda v: v >= 1, "must be at least 1"),
+                ("llm_timeout_s", lambda v: v > 0, "must be positive")):
+            value = getattr(self, key)
+            if value is not None and not ok(value):
+                raise ConfigError(f"{key.upper()}={value} {rule}.")
 
     # -- helpers -----------------------------------------------------------------------------
     @property

@@ -1,96 +1,21 @@
-"""Preferences: pairs of recent complete episodes and the judges that label them.
+"""Preferences: pairs of recent complete episodes, their labels, and the preference buffer P.
 
-Label convention (used everywhere, tested): `p_a_better` is the probability that the FIRST
-episode of a pair is preferred, `P(a > b)`. 1 means a is better, 0 means b is better.
+    pairs = sample_pairs(index, counter, tape_len, key, (rm_steps, rm_pairs))
+    p, valid = label_pairs_in_jit(judge, index, pairs)          # an in-jit judge, vmapped
+    feats_a, feats_b, ret_a, ret_b = pair_inputs(index, pairs)  # what a host judge sees
 
-Judges. An in-jit judge is a pure function on ONE pair, vmapped by the caller:
-
-    judge(features_a [F], features_b [F], return_a [], return_b []) -> (p_a_better [], valid [])
-
-A host judge (an LLM behind HTTP, a human) takes numpy arrays of many pairs and returns numpy
-arrays; the trainer then runs each iteration as jitted rollout -> host judge -> jitted update.
-
-The registry maps a name to a factory `factory(env, config) -> Judge`. Other modules register
-theirs with `register_judge` at import; `JUDGE_MODULES` names the module to import on first use
-(so `JUDGE=features` or `JUDGE=llm` need no change here or in the training loop).
-
-The `rule` judge (the paper's rule-based version) compares sparse episode returns. Ties are
-explicit (config `TIES`): `drop` (default; Algorithm 1 adds a pair only when one episode is
-strictly better, so the pair is masked out) or `half` (a soft label 0.5, kept).
+The judges themselves (the interface, the label convention `p_a_better = P(first episode
+preferred)`, rule / features / llm, the registry) are in `imap_jax/judges/`.
 """
 from __future__ import annotations
 
-import importlib
-from typing import Callable, Dict, List, NamedTuple, Tuple
+from typing import NamedTuple, Tuple
 
 import jax
 import jax.numpy as jnp
 
+from imap_jax.judges.base import Judge
 from imap_jax.rollout import EpisodeBatch, EpisodeIndex, EpisodeTape, gather_episodes, usable_episodes
-
-
-class Judge(NamedTuple):
-    """`fn` labels pairs; `host=False`: pure per-pair JAX function (see module docstring);
-    `host=True`: `fn(features_a [P, F], features_b, return_a [P], return_b [P]) -> (p [P], valid [P])`
-    on numpy arrays, called between jitted calls."""
-
-    fn: Callable
-    host: bool = False
-
-
-JudgeFactory = Callable[[object, object], Judge]
-
-JUDGES: Dict[str, JudgeFactory] = {}
-
-# judges living in their own modules, imported when first asked for
-JUDGE_MODULES: Dict[str, str] = {
-    "features": "imap_jax.feature_judge",
-    "llm": "imap_jax.llm_judge",
-}
-
-
-def register_judge(name: str, factory: JudgeFactory) -> None:
-    """Make `JUDGE=name` available. `factory(env, config) -> Judge`."""
-    JUDGES[name] = factory
-
-
-def judge_names() -> List[str]:
-    return sorted(set(JUDGES) | set(JUDGE_MODULES))
-
-
-def get_judge(name: str, env, config) -> Judge:
-    """Build the judge `name` for `env` (importing its module on first use)."""
-    if name not in JUDGES and name in JUDGE_MODULES:
-        importlib.import_module(JUDGE_MODULES[name])
-    if name not in JUDGES:
-        raise KeyError(f"judge {name!r} is not registered; known: {', '.join(judge_names())}")
-    return JUDGES[name](env, config)
-
-
-def rule_label(return_a: jax.Array, return_b: jax.Array, ties: str) -> Tuple[jax.Array, jax.Array]:
-    """Rule judge on one pair of sparse returns. `[] , [] -> (p_a_better [], valid [])`.
-
-    `ties='drop'`: equal returns give an invalid pair (label 0.5, masked out);
-    `ties='half'`: equal returns give a valid pair with label 0.5.
-    """
-    p = jnp.where(return_a > return_b, 1.0, jnp.where(return_a < return_b, 0.0, 0.5))
-    tie = return_a == return_b
-    valid = jnp.logical_not(tie) if ties == "drop" else jnp.ones_like(tie)
-    return p.astype(jnp.float32), valid
-
-
-def _rule_factory(env, config) -> Judge:
-    del env
-    ties = config.ties
-
-    def judge(features_a, features_b, return_a, return_b):
-        del features_a, features_b
-        return rule_label(return_a, return_b, ties)
-
-    return Judge(judge, host=False)
-
-
-register_judge("rule", _rule_factory)
 
 
 class PairSample(NamedTuple):

@@ -23,6 +23,7 @@ import numpy as np
 import envs
 from imap_jax import advantages, algorithms, networks, ppo, preferences
 from imap_jax.config import Config, ConfigError
+from imap_jax.judges import registry
 from imap_jax.rollout import (
     RolloutState, Transition, gather_episodes, init_rollout_state, make_rollout, warm_up,
 )
@@ -58,7 +59,7 @@ class Trainer:
                 f"{self.variant.reward_source!r} has no local rewards; use a global-advantage variant.")
         if self.variant.policy_loss not in ppo.POLICY_LOSSES:
             raise ConfigError(f"policy loss {self.variant.policy_loss!r} of ALGO={config.algo} is not registered.")
-        self.judge = preferences.get_judge(config.judge, env, config) if self.source.uses_preferences else None
+        self.judge = registry.get_judge(config.judge, env, config) if self.source.uses_preferences else None
         self.host_judge = bool(self.judge is not None and (self.judge.host or config.split_update))
         self.tape_len = config.tape_len or TAPE_EPISODES * env.episode_length
         if self.tape_len < env.episode_length + 1:

@@ -82,3 +82,52 @@ def test_adv_norm_keeps_the_old_boolean_spellings():
     assert parse_overrides(["ADV_NORM=false"]).adv_norm == "none"
     assert Config(adv_norm=True).adv_norm == "joint"                   # old config.json files
     assert parse_overrides(["ADV_NORM=per_agent"]).adv_norm == "per_agent"
+
+
+LLM_KEYS = ("llm_url", "llm_model", "llm_cache", "llm_concurrency", "llm_timeout_s")
+
+
+def test_llm_keys_are_saved_in_config_json_and_a_resume_keeps_them(tmp_path, monkeypatch):
+    import json
+
+    import envs
+    from imap_jax import host
+    monkeypatch.setenv("LLM_MODEL", "model-from-env")
+    for variable in ("LLM_URL", "LLM_CACHE", "LLM_CONCURRENCY", "LLM_TIMEOUT_S"):
+        monkeypatch.delenv(variable, raising=False)
+    cfg = parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm", "LLM_URL=http://10.0.0.7:8000",
+                           "LLM_CONCURRENCY=3", f"OUT_DIR={tmp_path}"])
+    # a key given wins, else the environment variable, else the judge's default
+    assert (cfg.llm_url, cfg.llm_model, cfg.llm_concurrency, cfg.llm_timeout_s) == (
+        "http://10.0.0.7:8000", "model-from-env", 3, 30.0)
+    assert cfg.llm_cache == str(tmp_path / "llm_judge_cache.jsonl")
+    assert parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm", "LLM_MODEL=given"]).llm_model == "given"
+    record = host.run_record(cfg, envs.make(cfg.env, **cfg.env_kwargs))
+    assert {k: record[k] for k in LLM_KEYS} == {k: getattr(cfg, k) for k in LLM_KEYS}
+    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(record))
+    for variable, value in (("LLM_URL", "http://elsewhere:1"), ("LLM_MODEL", "another-model"),
+                            ("LLM_CACHE", "/elsewhere.jsonl"), ("LLM_CONCURRENCY", "9"),
+                            ("LLM_TIMEOUT_S", "1")):
+        monkeypatch.setenv(variable, value)
+    resumed = host.config_of(tmp_path)
+    assert resumed == cfg and {k: getattr(resumed, k) for k in LLM_KEYS} == {k: getattr(cfg, k) for k in LLM_KEYS}
+    # without JUDGE=llm nothing is read from the environment
+    assert all(getattr(parse_overrides(["ENV=terran_5_vs_5"]), k) is None for k in LLM_KEYS)
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["LLM_URL=localhost:8000"], "LLM_URL=localhost:8000 must start with http:// or https://"),
+    (["JUDGE=llm", "LLM_CONCURRENCY=0"], "LLM_CONCURRENCY=0 must be at least 1"),
+    (["LLM_TIMEOUT_S=0"], "LLM_TIMEOUT_S=0.0 must be positive"),
+])
+def test_invalid_llm_keys_fail_before_compiling(args, phrase):
+    with pytest.raises(ConfigError) as err:
+        parse_overrides(["ENV=terran_5_vs_5"] + args)
+    assert phrase in str(err.value)
+
+
+def test_an_invalid_llm_environment_variable_names_itself(monkeypatch):
+    monkeypatch.setenv("LLM_CONCURRENCY", "many")
+    with pytest.raises(ConfigError, match="the environment variable LLM_CONCURRENCY=many is not a number"):
+        parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm"])
+    assert parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm", "LLM_CONCURRENCY=2"]).llm_concurrency == 2

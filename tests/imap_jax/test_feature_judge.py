@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from envs.combat import features as combat_features
-from imap_jax import feature_judge
+from imap_jax.judges import features as feature_judge
 
 N_ALLIES, N_ENEMIES, MAX_STEPS = 3, 4, 100
 
@@ -130,11 +130,11 @@ def test_weight_overrides_and_bad_arguments():
 
 
 def test_registered_as_judge_features():
-    from imap_jax import preferences
+    from imap_jax.judges import registry
 
     env = SimpleNamespace(name="protoss_3_vs_4", num_allies=N_ALLIES, num_enemies=N_ENEMIES,
                           episode_length=MAX_STEPS)
-    judge = preferences.get_judge("features", env, SimpleNamespace(ties="drop"))
+    judge = registry.get_judge("features", env, SimpleNamespace(ties="drop"))
     assert not judge.host
     p, valid = judge.fn(episode(), episode(ally_health=(0, 0, 0), won=0,
                                            enemy_health=(1, 1, 1, 1)), 0.0, 0.0)

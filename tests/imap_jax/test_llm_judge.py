@@ -1,6 +1,8 @@
 """The LLM judge against a scripted fake server: prompt, parsing, soft labels, every failure path
 (refused connection, 5xx then success, timeouts, verbose answers, #0, missing logprobs,
-disconnects, garbage), the disk cache and the JUDGE=llm registration."""
+disconnects, garbage), the disk cache, JUDGE=llm built from the Config keys, and IMAP-LLM
+training iterations through a server that refuses, fails, times out and talks garbage."""
+import json
 import math
 import re
 import time
@@ -10,11 +12,12 @@ import numpy as np
 import pytest
 
 from envs.combat import features as combat_features
-from imap_jax import llm_judge
-from imap_jax.llm_judge import LLMJudge, ScenarioInfo
-from imap_jax.local_llm import free_port
+from imap_jax.config import Config
+from imap_jax.judges import llm, llm_client, llm_prompt, registry
+from imap_jax.judges.llm import LLMJudge
+from imap_jax.judges.llm_prompt import ScenarioInfo
 
-from fake_llm_server import FakeChatServer, answer, disconnect, error, raw, slow
+from fake_llm_server import FakeChatServer, answer, disconnect, error, free_port, raw, slow
 
 TERRAN = ScenarioInfo("terran_2_vs_2", "terran", 2, 2, combat_features.RACE_UNITS["terran"])
 PROTOSS = ScenarioInfo("protoss_2_vs_2", "protoss", 2, 2, combat_features.RACE_UNITS["protoss"])
@@ -68,8 +71,8 @@ def sensible(body):
 # -- prompt ----------------------------------------------------------------------------------------
 
 def test_prompt_follows_the_paper_template():
-    s_good, s_bad = llm_judge.summarize(GOOD, TERRAN), llm_judge.summarize(BAD, TERRAN)
-    prompt = llm_judge.build_prompt(s_good, s_bad, TERRAN)
+    s_good, s_bad = llm_prompt.summarize(GOOD, TERRAN), llm_prompt.summarize(BAD, TERRAN)
+    prompt = llm_prompt.build_prompt(s_good, s_bad, TERRAN)
     for line in ("- Scenario : terran_2_vs_2",
                  "- Allied Team Agent Configuration : one Marine and one Marauder.",
                  "- Enemy Team Agent Configuration : one Marine and one Marauder.",
@@ -87,8 +90,8 @@ def test_prompt_follows_the_paper_template():
     assert "Shields" not in prompt  # terran units have none
 
     other_mix = episode((1.0, 1.0), (0.0, 0.0), ally_types=(2, 2), enemy_types=(2, 2))
-    protoss = llm_judge.build_prompt(llm_judge.summarize(GOOD, PROTOSS),
-                                     llm_judge.summarize(other_mix, PROTOSS), PROTOSS)
+    protoss = llm_prompt.build_prompt(llm_prompt.summarize(GOOD, PROTOSS),
+                                     llm_prompt.summarize(other_mix, PROTOSS), PROTOSS)
     assert "drawn anew for each trajectory" in protoss
     assert "0. Allied Team Agent Configuration : one Stalker and one Zealot" in protoss
     assert "0. Allied Team Agent Configuration : two Colossi" in protoss
@@ -97,9 +100,9 @@ def test_prompt_follows_the_paper_template():
 
 def test_cache_key_depends_on_model_order_and_content():
     judge = make_judge("http://127.0.0.1:1")
-    s_good, s_bad = llm_judge.summarize(GOOD, TERRAN), llm_judge.summarize(BAD, TERRAN)
+    s_good, s_bad = llm_prompt.summarize(GOOD, TERRAN), llm_prompt.summarize(BAD, TERRAN)
     key = judge.cache_key(s_good, s_bad)
-    assert key == judge.cache_key(llm_judge.summarize(GOOD.copy(), TERRAN), s_bad)
+    assert key == judge.cache_key(llm_prompt.summarize(GOOD.copy(), TERRAN), s_bad)
     assert key != judge.cache_key(s_bad, s_good)
     assert key != LLMJudge("http://127.0.0.1:1", "other", TERRAN).cache_key(s_good, s_bad)
 
@@ -107,7 +110,7 @@ def test_cache_key_depends_on_model_order_and_content():
 def test_chat_url_accepts_base_v1_and_full_endpoint():
     for url in ("http://h:8000", "http://h:8000/", "http://h:8000/v1",
                 "http://h:8000/v1/chat/completions"):
-        assert llm_judge.chat_url(url) == "http://h:8000/v1/chat/completions"
+        assert llm_client.chat_url(url) == "http://h:8000/v1/chat/completions"
 
 
 # -- parsing ---------------------------------------------------------------------------------------
@@ -118,12 +121,12 @@ def test_chat_url_accepts_base_v1_and_full_endpoint():
     ("#1 or #2", None), ("Trajectory 1 is better", None), ("#12", None), ("", None),
 ])
 def test_parse_text(text, expected):
-    assert llm_judge.parse_text(text) == expected
+    assert llm_prompt.parse_text(text) == expected
 
 
 def test_parse_logprobs_reads_the_answer_position_only():
     prefilled = answer("#1", SOFT)["body"]["choices"][0]
-    np.testing.assert_allclose(llm_judge.parse_logprobs(prefilled, prefilled=True),
+    np.testing.assert_allclose(llm_prompt.parse_logprobs(prefilled, prefilled=True),
                                [0.7, 0.2, 0.1])
     # without the pre-fill the digit must follow a leading "#"
     hashed = {"logprobs": {"content": [
@@ -131,11 +134,11 @@ def test_parse_logprobs_reads_the_answer_position_only():
         {"token": "2", "logprob": -0.1, "top_logprobs": [
             {"token": "2", "logprob": math.log(0.6)}, {"token": " 2", "logprob": math.log(0.2)},
             {"token": "1", "logprob": math.log(0.1)}, {"token": "The", "logprob": -3.0}]}]}}
-    np.testing.assert_allclose(llm_judge.parse_logprobs(hashed, prefilled=False),
+    np.testing.assert_allclose(llm_prompt.parse_logprobs(hashed, prefilled=False),
                                [0.1 / 0.9, 0.8 / 0.9, 0.0])
     verbose = answer("Trajectory 1", {"Trajectory": -0.1, "1": -3.0})["body"]["choices"][0]
-    assert llm_judge.parse_logprobs(verbose, prefilled=True) is None
-    assert llm_judge.parse_logprobs({"message": {"content": "#1"}}, prefilled=True) is None
+    assert llm_prompt.parse_logprobs(verbose, prefilled=True) is None
+    assert llm_prompt.parse_logprobs({"message": {"content": "#1"}}, prefilled=True) is None
 
 
 # -- labels ----------------------------------------------------------------------------------------
@@ -181,7 +184,7 @@ def test_refused_connection_falls_back_fast_and_marks_the_server_down():
 
 def test_fallbacks_reach_the_training_log():
     """The host loop logs the judge's counters of each call beside the iteration's metrics."""
-    from imap_jax.preferences import Judge
+    from imap_jax.judges.base import Judge
     from imap_jax.train import host_judge_metrics
 
     judge = make_judge(f"http://127.0.0.1:{free_port()}")
@@ -190,6 +193,8 @@ def test_fallbacks_reach_the_training_log():
     assert logged["judge/fallbacks"].shape == (3,)
     np.testing.assert_array_equal(logged["judge/fallbacks"], [2.0, 2.0, 2.0])
     np.testing.assert_array_equal(logged["judge/fallback_rate"], [1.0, 1.0, 1.0])
+    # the first prompt's 3 refused tries; the second fails fast (server down), sends nothing
+    np.testing.assert_array_equal(logged["judge/errors"], [3.0, 3.0, 3.0])
     assert host_judge_metrics(Judge(lambda *a: None, host=True), num_seeds=3) == {}
 
 
@@ -290,7 +295,7 @@ def test_empty_slots_and_broken_features_never_reach_the_server_or_crash():
     assert stats["empty"] == 1 and stats["fallbacks"] == 1 and stats["llm_labels"] == 1
     assert p[0] == 0.0  # rule: the empty slot (no win) loses to a win
     assert len(server.requests) == 2  # only the broken-but-real pair, both orders
-    summary = llm_judge.summarize(broken, TERRAN)
+    summary = llm_prompt.summarize(broken, TERRAN)
     assert summary["ally_types"][0] == "medivac" and summary["ally_health"][0] == 0.0
 
 
@@ -313,25 +318,105 @@ def test_cache_on_disk_serves_repeated_pairs(tmp_path):
         assert len(server.requests) == 8
     with open(cache, "a") as fh:
         fh.write('{"key": "truncated')  # a run killed mid-write
-    assert len(llm_judge.JudgeCache(cache)) == 8
+    assert len(llm_client.JudgeCache(cache)) == 8
 
 
-def test_registered_as_judge_llm(monkeypatch, tmp_path):
-    from imap_jax import preferences
-
+def test_judge_llm_is_built_from_the_config_keys(monkeypatch, tmp_path):
     env = SimpleNamespace(name="terran_2_vs_2", race="terran", num_allies=2, num_enemies=2,
                           unit_type_names=combat_features.RACE_UNITS["terran"])
-    config = SimpleNamespace(ties="drop", out_dir=str(tmp_path))
     monkeypatch.setenv("LLM_URL", f"http://127.0.0.1:{free_port()}")  # nothing listens
     monkeypatch.setenv("LLM_MODEL", "qwen3-test")
-    judge = preferences.get_judge("llm", env, config)
+    monkeypatch.delenv("LLM_CACHE", raising=False)
+    config = Config(env="terran_5_vs_5", judge="llm", ties="drop", out_dir=str(tmp_path),
+                    llm_timeout_s=5.0)
+    judge = registry.get_judge("llm", env, config)
     assert judge.host
     p, valid = judge.fn(*batch((GOOD, BAD), (MEH, BAD)))
     # server down: rule labels; equal returns (both undecided) are dropped with TIES=drop
     np.testing.assert_array_equal(p, [1.0, 0.5])
     np.testing.assert_array_equal(valid, [True, False])
     assert judge.fn.model == "qwen3-test" and judge.fn.last_stats["fallbacks"] == 2
-    logged = llm_judge.judge_metrics(judge.fn.last_stats)
+    assert judge.fn.url == llm_client.chat_url(config.llm_url)
+    assert judge.fn.cache.path == str(tmp_path / llm.CACHE_FILE)
+    assert (judge.fn.concurrency, judge.fn.timeout_s) == (llm.SETTINGS["llm_concurrency"][1], 5.0)
+    logged = llm.judge_metrics(judge.fn.last_stats)
     assert logged["judge/fallback_rate"] == 1.0 and logged["judge/llm_labels"] == 0.0
+    memory_only = registry.get_judge("llm", env, config.replace(llm_cache=llm.LLM_CACHE_OFF))
+    assert memory_only.fn.cache.path is None
     with pytest.raises(ValueError, match="combat env"):
-        llm_judge.judge_factory(SimpleNamespace(name="halfcheetah_2x3"), config)
+        llm.judge_factory(SimpleNamespace(name="halfcheetah_2x3"), config)
+
+
+# -- IMAP-LLM training through faults --------------------------------------------------------------
+
+GARBAGE = [raw(200, b"<html>bad gateway</html>"), raw(200, b'{"choices": []}'),
+           answer("If trajectory 1 is better I output #1, otherwise #2."), disconnect()]
+# what the server does during each training iteration, and the error kinds that may show
+PHASES = [("refuses connections", {"error_connection"}),
+          ("answers 500", {"error_http_5xx"}),
+          ("times out", {"error_timeout"}),
+          ("answers garbage", {"error_bad_json", "error_bad_reply", "error_unparsed", "error_disconnect"}),
+          ("recovered", set())]
+
+
+@pytest.mark.slow
+def test_imap_llm_trains_through_server_faults_and_counts_every_fallback(tmp_path, monkeypatch):
+    """Real IMAP-LLM iterations (collect -> LLM judge over HTTP -> learn, `host.run`) while the
+    fake server refuses, answers 500, times out, sends garbage, then recovers: the run never
+    stops, and in each faulty iteration every pair falls back to the rule label and is counted
+    in `judge/fallbacks` (nothing was answered yet, so no pair can come from the cache)."""
+    from imap_jax import host
+
+    server = FakeChatServer([error(500)])
+    built = []
+
+    def llm_with_short_waits(env, config):   # the real factory; retries and the down mark kept short
+        judge = llm.judge_factory(env, config)
+        judge.fn.backoff_s, judge.fn.down_cooldown_s = 0.01, 0.0
+        built.append(judge.fn)
+        return judge
+
+    def phase(iteration):
+        name = PHASES[iteration][0]
+        if name == "refuses connections":
+            server.stop_listening()
+        elif not server.listening:
+            server.listen_again()
+        server.script = {"answers 500": [error(500)], "times out": [slow(1.0, answer("#1"))],
+                         "answers garbage": lambda body: GARBAGE[len(server.requests) % len(GARBAGE)],
+                         "recovered": sensible}.get(name, server.script)
+
+    stats = []
+
+    def on_chunk(state, done):
+        stats.append(dict(built[0].last_stats))
+        if done < len(PHASES):
+            phase(done)
+
+    monkeypatch.setitem(registry.JUDGES, "llm", llm_with_short_waits)
+    config = Config(env="terran_5_vs_5", algo="imap", judge="llm", num_envs=2, rollout_len=8,
+                    minibatch_size=16, epochs=1, hidden=8, rm_hidden=8, rm_steps=1, rm_pairs=4,
+                    total_steps=len(PHASES) * 16, chunk_iters=1, ckpt_every=100,
+                    env_options=(("episode_length", 4),), out_dir=str(tmp_path),
+                    llm_url=server.url, llm_model="fake-model", llm_concurrency=4, llm_timeout_s=0.25)
+    pairs = config.seeds * config.rm_steps * config.rm_pairs
+    with server:
+        phase(0)
+        summary = host.run(config, tmp_path / "run", progress=False, on_chunk=on_chunk)
+    built[0].close()
+    rows = [json.loads(line) for line in (tmp_path / "run" / host.METRICS_FILE).read_text().splitlines()]
+    assert summary["iterations"] == len(rows) == len(stats) == len(PHASES)
+    assert all(row["finite"] == 1.0 for row in rows)
+    for (name, kinds), row, st in zip(PHASES, rows, stats):
+        errors = {k for k, v in st.items() if k.startswith("error_") and v}
+        if kinds:
+            assert row["judge/fallbacks"] == pairs and row["judge/llm_labels"] == 0, (name, row)
+            assert row["judge/fallback_rate"] == 1.0 and st.get("cache_hits", 0) == 0
+            # every prompt sent failed at least once, with this phase's kinds of failure only
+            assert errors and errors <= kinds, (name, errors)
+            assert row["judge/errors"] >= st["prompts"] > 0
+        else:
+            assert row["judge/fallbacks"] == 0 and row["judge/llm_labels"] == pairs, (name, row)
+            assert not errors and row["judge/errors"] == 0
+    saved = json.loads((tmp_path / "run" / host.CONFIG_FILE).read_text())
+    assert (saved["llm_url"], saved["llm_model"], saved["llm_timeout_s"]) == (server.url, "fake-model", 0.25)

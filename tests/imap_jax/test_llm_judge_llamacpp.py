@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from envs.combat import features as combat_features
-from imap_jax import llm_judge
-from imap_jax.llm_judge import LLMJudge, ScenarioInfo
-from imap_jax.local_llm import LocalLlamaServer, smollm2_gguf_path
+from experiments.local_llm import LocalLlamaServer, smollm2_gguf_path
+from imap_jax.judges import llm_client, llm_prompt
+from imap_jax.judges.llm import LLMJudge
+from imap_jax.judges.llm_prompt import ScenarioInfo
 
 pytestmark = pytest.mark.llm
 
@@ -38,11 +39,11 @@ def server_url():
 
 def test_raw_reply_has_the_prefilled_answer_and_logprobs(server_url):
     judge = LLMJudge(server_url, MODEL, SCENARIO)
-    prompt = llm_judge.build_prompt(llm_judge.summarize(GOOD, SCENARIO),
-                                    llm_judge.summarize(BAD, SCENARIO), SCENARIO)
-    reply = llm_judge.post_json(judge.url, judge.request_body(prompt), timeout_s=120)
+    prompt = llm_prompt.build_prompt(llm_prompt.summarize(GOOD, SCENARIO),
+                                     llm_prompt.summarize(BAD, SCENARIO), SCENARIO)
+    reply = llm_client.post_json(judge.url, judge.request_body(prompt), timeout_s=120)
     choice = reply["choices"][0]
-    probs = llm_judge.parse_logprobs(choice, prefilled=True)
+    probs = llm_prompt.parse_logprobs(choice, prefilled=True)
     assert probs is not None, choice
     assert probs.shape == (3,) and np.all(probs >= 0)
     assert probs.sum() == pytest.approx(1.0)

@@ -9,6 +9,7 @@ import pytest
 
 from imap_jax import preferences
 from imap_jax.config import ConfigError, parse_overrides
+from imap_jax.judges import base, registry
 from imap_jax.rollout import EpisodeBatch, make_rollout, usable_episodes
 from imap_jax.train import Runner, Trainer
 
@@ -61,15 +62,22 @@ def _counting_rule(env, config):
     """The rule judge as a host judge that records how many pairs each call labels."""
     def judge(fa, fb, ra, rb):
         JUDGED.append(len(ra))
-        return preferences.rule_label(jnp.asarray(ra), jnp.asarray(rb), config.ties)
-    return preferences.Judge(judge, host=True)
+        return base.rule_labels(ra, rb, config.ties)
+    return base.Judge(judge, host=True)
 
 
 @pytest.fixture(scope="module")
-def trained():
+def counting_rule_judge():
+    """`JUDGE=counting_rule` while this module's runs are built."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(registry.JUDGES, "counting_rule", _counting_rule)
+        yield
+
+
+@pytest.fixture(scope="module")
+def trained(counting_rule_judge):
     """ITERS iterations with P on one seed, labels from a host judge (collect -> judge -> learn;
     the fused path with P is covered by tests/imap_jax/test_checkpoint_resume.py)."""
-    preferences.register_judge("counting_rule", _counting_rule)
     JUDGED.clear()
     runner = Runner(parse_overrides(BASE + [f"TOTAL_STEPS={ITERS * 4 * ROLL}", "JUDGE=counting_rule"]))
     assert runner.trainer.host_judge

@@ -1,4 +1,5 @@
-"""The rollout's episode ring buffer against the raw trajectory; pair sampling; the rule judge."""
+"""The rollout's episode ring buffer against the raw trajectory; pair sampling (the rule judge:
+tests/imap_jax/test_judges.py)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -76,24 +77,3 @@ def test_sample_pairs_draws_distinct_usable_episodes(rolled):
     none = sample(empty, rs.counter, TAPE, jax.random.PRNGKey(5), (3,))
     assert not bool(none.usable.any())
 
-
-def test_rule_judge_labels_and_ties():
-    ra, rb = jnp.array([2.0, 1.0, 3.0]), jnp.array([1.0, 2.0, 3.0])
-    p, valid = jax.vmap(lambda a, b: preferences.rule_label(a, b, "drop"))(ra, rb)
-    np.testing.assert_array_equal(p, [1.0, 0.0, 0.5])
-    np.testing.assert_array_equal(valid, [True, True, False])
-    p, valid = jax.vmap(lambda a, b: preferences.rule_label(a, b, "half"))(ra, rb)
-    np.testing.assert_array_equal(p, [1.0, 0.0, 0.5])
-    np.testing.assert_array_equal(valid, [True, True, True])
-
-
-def test_judge_registry_builds_rule_and_knows_other_modules():
-    class Cfg:
-        ties = "half"
-    judge = preferences.get_judge("rule", None, Cfg())
-    assert not judge.host
-    p, valid = judge.fn(jnp.zeros(2), jnp.zeros(2), jnp.array(1.0), jnp.array(1.0))
-    assert float(p) == 0.5 and bool(valid)
-    assert {"rule", "features", "llm"} <= set(preferences.judge_names())
-    with pytest.raises(KeyError):
-        preferences.get_judge("nope", None, Cfg())

@@ -6,11 +6,15 @@ not use, only its data file is read). Good for testing the judge protocol offlin
 cannot judge battles.
 
     with LocalLlamaServer(smollm2_gguf_path()) as url:
-        judge = LLMJudge(url, "smollm2", scenario)
+        judge = LLMJudge(url, "smollm2", scenario)        # imap_jax.judges.llm
 
 Or serve it for a training run in another shell (Ctrl-C stops it):
 
-    python -m imap_jax.local_llm --port 8080        # then LLM_URL=http://127.0.0.1:8080
+    python -m experiments.local_llm --port 8080     # then LLM_URL=http://127.0.0.1:8080
+
+A tool beside the experiments, not part of the trainer: `JUDGE=llm` talks to any
+OpenAI-compatible server, and this is one way to have one offline (`experiments.judge_agreement
+--serve-smollm2`, tests/imap_jax/test_llm_judge_llamacpp.py).
 """
 from __future__ import annotations
 
@@ -100,7 +104,7 @@ class LocalLlamaServer:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m imap_jax.local_llm",
+    parser = argparse.ArgumentParser(prog="python -m experiments.local_llm",
                                      description="Serve a GGUF chat model on 127.0.0.1.")
     parser.add_argument("--model", default=None, help="GGUF path (default: SmolLM2-135M)")
     parser.add_argument("--port", type=int, default=8080)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from envs.combat import features as combat_features
-from imap_jax import judge_agreement as ja
+from experiments import judge_agreement as ja
 
 from fake_llm_server import FakeChatServer, answer
 

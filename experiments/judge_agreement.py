@@ -1,14 +1,20 @@
 """How often two preference judges agree on the same episode pairs.
 
-    python -m imap_jax.judge_agreement --env protoss_5_vs_5 --judges rule,features
+    python -m experiments.judge_agreement --env protoss_5_vs_5 --judges rule,features
     LLM_URL=http://127.0.0.1:8000 LLM_MODEL=Qwen/Qwen3-4B \\
-        python -m imap_jax.judge_agreement --env protoss_5_vs_5 --judges features,llm --pairs 256
-    python -m imap_jax.judge_agreement --judges features,llm --serve-smollm2 --pairs 8
+        python -m experiments.judge_agreement --env protoss_5_vs_5 --judges features,llm --pairs 256
+    python -m experiments.judge_agreement --judges features,llm --serve-smollm2 --pairs 8
 
 Episodes come from the combat env (`--source env`) under a policy that mixes the built-in AI
 with random valid actions, each env at its own noise level from 0 (the AI) to 1 (random), so
-that wins, losses and everything between show up; or from random plausible feature vectors
-(`--source synthetic`, no env compile). Pairs are drawn uniformly among distinct episodes.
+that wins, losses and everything between show up, each with the env's sparse episode return;
+or from random plausible feature vectors (`--source synthetic`, no env compile), whose return
+is the features' won - lost. Pairs are drawn uniformly among distinct episodes.
+
+Each judge is built as training builds it, by `imap_jax.judges.registry` from a Config of the
+scenario with `TIES=half` (every pair gets a label; equal returns read as a tie) and the
+`--llm-*` options as its `LLM_*` keys; so `llm` keeps the rule label for a `#0` answer, as
+`JUDGE=llm` does.
 
 A label is decisive when `|p - 0.5| > margin`: it says "a" or "b", otherwise "tie". The report
 gives, per judge, how often it is decisive, and per pair of judges the 3x3 table of
@@ -28,6 +34,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from envs.combat import features as combat_features
+from imap_jax.config import Config
+from imap_jax.judges import registry
+from imap_jax.judges.base import Judge
+from imap_jax.judges.llm import LLM_CACHE_OFF
 
 OUTCOMES = ("a", "tie", "b")
 DEFAULT_MARGIN = 0.05
@@ -68,10 +78,11 @@ def synthetic_features(rng: np.random.Generator, n_allies: int, n_enemies: int,
     return np.asarray(out, np.float32)
 
 
-def env_features(env, num_envs: int, num_steps: int, seed: int) -> np.ndarray:
-    """`[episodes, F]` features of every episode finished in `num_steps` steps of `num_envs`
-    combat envs; env e takes a random valid action with probability e / (num_envs - 1), the
-    built-in AI's action otherwise."""
+def env_episodes(env, num_envs: int, num_steps: int, seed: int) -> Tuple[np.ndarray, np.ndarray]:
+    """`([episodes, F], [episodes])`: features and summed env rewards (the sparse return, with
+    `env`'s reward) of every episode finished in `num_steps` steps of `num_envs` combat envs;
+    env e takes a random valid action with probability e / (num_envs - 1), the built-in AI's
+    action otherwise."""
     import jax
     import jax.numpy as jnp
 
@@ -89,18 +100,21 @@ def env_features(env, num_envs: int, num_steps: int, seed: int) -> np.ndarray:
         key_reset, key_steps = jax.random.split(key)
         states = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
 
-        def body(states, key):
+        def body(carry, key):
+            states, ret = carry
             keys = jax.random.split(key, num_envs)
             actions = jax.vmap(act)(states, keys, noise)
             states = jax.vmap(env.step)(states, actions)
-            return states, (states.features, states.done)
+            ret = ret + states.reward
+            return (states, jnp.where(states.done, 0.0, ret)), (states.features, states.done, ret)
 
-        _, (feats, done) = jax.lax.scan(body, states, jax.random.split(key_steps, num_steps))
-        return feats, done
+        carry = (states, jnp.zeros((num_envs,)))
+        _, (feats, done, ret) = jax.lax.scan(body, carry, jax.random.split(key_steps, num_steps))
+        return feats, done, ret
 
-    feats, done = jax.jit(rollout)(jax.random.PRNGKey(seed))
-    feats, done = np.asarray(feats), np.asarray(done)
-    return feats[done]
+    feats, done, ret = jax.device_get(jax.jit(rollout)(jax.random.PRNGKey(seed)))
+    done = np.asarray(done)
+    return np.asarray(feats)[done], np.asarray(ret, np.float32)[done]
 
 
 def sample_pairs(num_episodes: int, num_pairs: int, rng: np.random.Generator
@@ -114,7 +128,8 @@ def sample_pairs(num_episodes: int, num_pairs: int, rng: np.random.Generator
 
 
 def sparse_returns(features: np.ndarray) -> np.ndarray:
-    """`[...]` the combat env's sparse episode return: +1 won, -1 lost, 0 otherwise (SMACv2)."""
+    """`[...]` the sparse return the features imply: +1 won, -1 lost, 0 otherwise (SMACv2's,
+    time-outs 0); for synthetic episodes, which have no env."""
     return np.asarray(combat_features.sparse_return(features), np.float32)
 
 
@@ -172,36 +187,30 @@ def format_report(names: Sequence[str], labels: Dict[str, np.ndarray],
 
 # -- judges ----------------------------------------------------------------------------------------
 
-def in_jit_labels(fn, fa, fb, ra, rb) -> np.ndarray:
+def judge_config(env_name: str, judge: str, args: argparse.Namespace) -> Config:
+    """The Config the judge `judge` is built from: the scenario, `TIES=half`, the LLM keys."""
+    return Config(env=env_name, judge=judge, ties="half", llm_url=args.llm_url,
+                  llm_model=args.llm_model, llm_cache=args.llm_cache,
+                  llm_concurrency=args.llm_concurrency, llm_timeout_s=args.llm_timeout)
+
+
+def label(judge: Judge, fa, fb, ra, rb) -> np.ndarray:
+    """`[P]` labels of `judge` on the pairs `fa, fb [P, F]`, `ra, rb [P]`: a host judge on the
+    numpy arrays, an in-jit judge vmapped and jitted."""
+    if judge.host:
+        return np.asarray(judge.fn(fa, fb, ra, rb)[0])
     import jax
 
-    p, _ = jax.jit(jax.vmap(fn))(fa, fb, ra, rb)
+    p, _ = jax.jit(jax.vmap(judge.fn))(fa, fb, ra, rb)
     return np.asarray(p)
 
 
-def label_with(name: str, env, fa, fb, ra, rb, llm) -> np.ndarray:
-    """`[P]` labels of judge `name` (rule | features | llm)."""
-    if name == "rule":
-        from imap_jax.llm_judge import rule_labels
-
-        return rule_labels(ra, rb, ties="half")[0]
-    if name == "features":
-        from imap_jax.feature_judge import feature_judge_for_env
-
-        return in_jit_labels(feature_judge_for_env(env), fa, fb, ra, rb)
-    if name == "llm":
-        p, _, stats = llm.judge(fa, fb, ra, rb)
-        llm.last_stats = stats
-        return p
-    raise ValueError(f"unknown judge {name!r}; choose from rule, features, llm")
-
-
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m imap_jax.judge_agreement",
+    parser = argparse.ArgumentParser(prog="python -m experiments.judge_agreement",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="protoss_5_vs_5", help="combat scenario")
     parser.add_argument("--judges", default="rule,features",
-                        help="comma-separated, two or more of rule, features, llm")
+                        help=f"comma-separated, two or more of {', '.join(registry.judge_names())}")
     parser.add_argument("--source", choices=("env", "synthetic"), default="env")
     parser.add_argument("--envs", type=int, default=64, help="parallel envs (source env)")
     parser.add_argument("--steps", type=int, default=400, help="steps per env (source env)")
@@ -209,9 +218,10 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     parser.add_argument("--pairs", type=int, default=512)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--margin", type=float, default=DEFAULT_MARGIN)
-    parser.add_argument("--llm-url", default=None, help="default $LLM_URL")
-    parser.add_argument("--llm-model", default=None, help="default $LLM_MODEL")
-    parser.add_argument("--llm-cache", default=None, help="JSON-lines answer cache")
+    parser.add_argument("--llm-url", default=None, help="LLM_URL; default $LLM_URL")
+    parser.add_argument("--llm-model", default=None, help="LLM_MODEL; default $LLM_MODEL")
+    parser.add_argument("--llm-cache", default=LLM_CACHE_OFF,
+                        help="LLM_CACHE: a JSON-lines answer cache; default off (memory only)")
     parser.add_argument("--llm-concurrency", type=int, default=8)
     parser.add_argument("--llm-timeout", type=float, default=60.0)
     parser.add_argument("--serve-smollm2", action="store_true",
@@ -220,6 +230,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     args.judges = [j.strip() for j in args.judges.split(",") if j.strip()]
     if len(args.judges) < 2:
         parser.error("--judges needs at least two judges")
+    unknown = [j for j in args.judges if j not in registry.judge_names()]
+    if unknown:
+        parser.error(f"unknown judge(s) {', '.join(unknown)}; choose from {', '.join(registry.judge_names())}")
     return args
 
 
@@ -231,47 +244,46 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, np.ndarray]:
     if args.source == "env":
         import envs
 
-        env = envs.make(args.env)
-        feats = env_features(env, args.envs, args.steps, args.seed)
+        env = envs.make(args.env, reward="sparse")
+        feats, returns = env_episodes(env, args.envs, args.steps, args.seed)
         origin = f"{args.envs} envs x {args.steps} steps, built-in AI mixed with random actions"
     else:
         env = scenario_namespace(args.env, episode_length=200)
         feats = synthetic_features(rng, env.num_allies, env.num_enemies, args.episodes,
                                    env.episode_length, shields=env.race == "protoss")
+        returns = sparse_returns(feats)
         origin = "synthetic features"
     a, b = sample_pairs(len(feats), args.pairs, rng)
-    fa, fb = feats[a], feats[b]
-    ra, rb = sparse_returns(fa), sparse_returns(fb)
+    fa, fb, ra, rb = feats[a], feats[b], returns[a], returns[b]
     print(f"{args.env}: {len(feats)} episodes ({origin}; win rate {np.mean(feats[:, -1]):.1%}) "
           f"in {time.monotonic() - start:.1f} s")
 
-    server, llm = None, None
+    server, judges = None, {}
     try:
-        if "llm" in args.judges:
-            from imap_jax.llm_judge import LLMJudge
+        if args.serve_smollm2 and "llm" in args.judges:
+            from experiments.local_llm import LocalLlamaServer, smollm2_gguf_path
 
-            url, model = args.llm_url, args.llm_model
-            if args.serve_smollm2:
-                from imap_jax.local_llm import LocalLlamaServer, smollm2_gguf_path
-
-                server = LocalLlamaServer(smollm2_gguf_path(), n_parallel=1)
-                url, model = server.start(), model or "smollm2-135m"
-            llm = LLMJudge.from_env(env, url=url, model=model, cache_path=args.llm_cache,
-                                    concurrency=args.llm_concurrency,
-                                    timeout_s=args.llm_timeout, on_tie="half")
+            server = LocalLlamaServer(smollm2_gguf_path(), n_parallel=1)
+            args.llm_url, args.llm_model = server.start(), args.llm_model or "smollm2-135m"
+        judges = {name: registry.get_judge(name, env, judge_config(args.env, name, args))
+                  for name in args.judges}
         labels = {}
-        for name in args.judges:
+        for name, judge in judges.items():
             t = time.monotonic()
-            labels[name] = label_with(name, env, fa, fb, ra, rb, llm)
+            labels[name] = label(judge, fa, fb, ra, rb)
             print(f"{name}: labelled {len(fa)} pairs in {time.monotonic() - t:.1f} s")
         print(format_report(args.judges, labels, args.margin))
-        if llm is not None:
-            s = llm.last_stats
-            shown = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                              for k, v in sorted(s.items()))
-            print(f"llm ({llm.model} at {llm.url}): {shown}")
-            llm.close()
+        for name, judge in judges.items():
+            stats = getattr(judge.fn, "last_stats", None)
+            if stats is not None:
+                shown = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                  for k, v in sorted(stats.items()))
+                where = f" ({judge.fn.model} at {judge.fn.url})" if hasattr(judge.fn, "url") else ""
+                print(f"{name}{where}: {shown}")
     finally:
+        for judge in judges.values():
+            if hasattr(judge.fn, "close"):
+                judge.fn.close()
         if server is not None:
             server.stop()
     return labels

@@ -22,13 +22,12 @@ The feature layout is `envs.combat.features` (shared with the combat env).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-import importlib.util
-from typing import Callable, Tuple
 
 import jax
 import jax.numpy as jnp
 
 from envs.combat import features as combat_features
+from imap_jax.judges.base import Judge, PairJudge
 
 DEFAULT_MAX_STEPS = 200  # normaliser for `steps` when the env's episode length is not given
 DEFAULT_TEMPERATURE = 0.1  # a score gap of 0.3 (e.g. 30% more ally health) gives p = 0.95
@@ -95,11 +94,6 @@ def score_to_label(score_a: jax.Array, score_b: jax.Array, temperature: float) -
     return jax.nn.sigmoid(diff / temperature)
 
 
-PairJudge = Callable[
-    [jax.Array, jax.Array, jax.Array, jax.Array], Tuple[jax.Array, jax.Array]
-]
-
-
 def make_feature_judge(
     n_allies: int,
     n_enemies: int,
@@ -144,23 +138,10 @@ def feature_judge_for_env(env, **kwargs) -> PairJudge:
     return make_feature_judge(env.num_allies, env.num_enemies, **kwargs)
 
 
-def judge_factory(env, config):
-    """`preferences` factory for `JUDGE=features` (a combat env; in-jit judge)."""
+def judge_factory(env, config) -> Judge:
+    """The registry's factory for `JUDGE=features` (a combat env; in-jit judge)."""
     del config
-    from imap_jax import preferences
-
     if not hasattr(env, "num_allies"):
         raise ValueError(f"JUDGE=features needs a combat env (ENV=protoss_5_vs_5, ...); "
                          f"{getattr(env, 'name', env)} has no unit features")
-    return preferences.Judge(feature_judge_for_env(env), host=False)
-
-
-def _register() -> None:
-    if importlib.util.find_spec("imap_jax.preferences") is None:
-        return  # used without the trainer
-    from imap_jax import preferences
-
-    preferences.register_judge("features", judge_factory)
-
-
-_register()
+    return Judge(feature_judge_for_env(env), host=False)

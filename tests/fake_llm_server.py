@@ -6,16 +6,26 @@
 The script is a list of actions used one per request, in order, the last one repeating; or a
 callable `(request_body) -> action`. Actions: `answer(...)` (a chat reply), `error(status)`,
 `raw(status, bytes)`, `slow(seconds, action)`, `disconnect()` (headers promise a body that never
-comes). `server.requests` records every request body.
+comes). `server.requests` records every request body. `server.script` may be swapped between
+requests; `server.stop_listening()` closes the port (connections are refused) until
+`server.listen_again()` opens it again.
 """
 from __future__ import annotations
 
 import http.server
 import json
 import math
+import socket
 import threading
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Union
+
+
+def free_port() -> int:
+    """An unused TCP port on 127.0.0.1 (nothing listens there: connections are refused)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def answer(text: str, logprobs: Optional[Dict[str, float]] = None,
@@ -97,10 +107,16 @@ class FakeChatServer:
                 self.wfile.write(data)
                 return None
 
-        self._httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._handler = Handler
+        self._bind(0)
+        self.port = self._httpd.server_address[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def _bind(self, port: int) -> None:
+        self._httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), self._handler)
         self._httpd.daemon_threads = True
-        self.url = f"http://127.0.0.1:{self._httpd.server_address[1]}"
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+        self.listening = False
 
     def _next(self, body: dict) -> dict:
         with self._lock:
@@ -112,9 +128,21 @@ class FakeChatServer:
 
     def __enter__(self) -> "FakeChatServer":
         self._thread.start()
+        self.listening = True
         return self
 
-    def __exit__(self, *exc) -> None:
+    def stop_listening(self) -> None:
+        """Close the port: from now on connections to `url` are refused."""
         self._httpd.shutdown()
         self._httpd.server_close()
         self._thread.join(timeout=5)
+        self.listening = False
+
+    def listen_again(self) -> None:
+        """Serve `script` at the same `url` again."""
+        self._bind(self.port)
+        self.__enter__()
+
+    def __exit__(self, *exc) -> None:
+        if self.listening:
+            self.stop_listening()

@@ -1,0 +1,75 @@
+"""The package's import graph: acyclic, with every import counted (those inside functions too),
+no module loaded by name at run time, and every module importable in a fresh interpreter."""
+import ast
+import subprocess
+import sys
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+
+import imap_jax
+
+PACKAGE = Path(imap_jax.__file__).parent
+# Modules allowed to load a module by name, and why. evaluate.py: `envs.combat.render` (outside
+# this package, so no edge of the graph below), imported only when a video is asked for.
+IMPORTLIB_USERS = {"imap_jax.evaluate"}
+NOT_IMPORTED = {"imap_jax.__main__"}   # runs the command line when imported
+
+
+def _modules():
+    """`{dotted name: path}` of every module of the package (packages by their `__init__.py`)."""
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = ("imap_jax",) + path.relative_to(PACKAGE).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def _imports(name, path, modules):
+    """Modules of the package that `name` imports anywhere in its file, and whether it names
+    importlib or `__import__`."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found, dynamic = set(), False
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+            dynamic |= any(alias.name.split(".")[0] == "importlib" for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = ".".join(up + ([base] if base else []))
+            dynamic |= base.split(".")[0] == "importlib"
+            # `from pkg import mod` depends on pkg.mod when that is a module, else on pkg
+            found |= {f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names}
+        elif isinstance(node, ast.Name) and node.id == "__import__":
+            dynamic = True
+    return {m for m in found if m in modules and m != name}, dynamic
+
+
+def test_the_import_graph_is_acyclic_and_static():
+    modules = _modules()
+    assert {"imap_jax.judges.registry", "imap_jax.judges.base", "imap_jax.preferences"} <= set(modules)
+    graph, dynamic = {}, set()
+    for name, path in modules.items():
+        graph[name], uses_importlib = _imports(name, path, modules)
+        if uses_importlib:
+            dynamic.add(name)
+    assert dynamic <= IMPORTLIB_USERS, f"modules loading modules by name: {sorted(dynamic - IMPORTLIB_USERS)}"
+    try:
+        order = list(TopologicalSorter(graph).static_order())
+    except CycleError as err:
+        cycle = " -> ".join(reversed(err.args[1]))
+        raise AssertionError(f"import cycle (each imports the next): {cycle}") from None
+    # the judges' wing depends on nothing of the trainer
+    wing = {m for m in modules if m.startswith("imap_jax.judges")}
+    for name in wing:
+        assert graph[name] <= wing, f"{name} imports {sorted(graph[name] - wing)}"
+    assert order.index("imap_jax.judges.registry") < order.index("imap_jax.config")
+
+
+def test_every_module_imports_in_a_fresh_interpreter():
+    names = sorted(set(_modules()) - NOT_IMPORTED)
+    code = "import importlib, sys\nfor name in sys.argv[1:]:\n    importlib.import_module(name)\n"
+    result = subprocess.run([sys.executable, "-c", code, *names], capture_output=True, text=True,
+                            cwd=PACKAGE.parent, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
