@@ -104,7 +104,7 @@ class Config:
     # same name, else the judge's default, here, once; config.json keeps it, so RESUME asks the same judge
     llm_url: Optional[str] = None          # OpenAI-compatible server, e.g. http://127.0.0.1:8000
     llm_model: Optional[str] = None        # the model name it serves (part of the cache key)
-    llm_cache: Optional[str] = None        # JSON-lines answer cache, default <OUT_DIR>/llm_judge_cache.jsonl; off: memory only
+    llm_cache: Optional[str] = None        # answer cache (JSON lines); default <OUT_DIR>/llm_judge_cache.jsonl; off: in memory
     llm_concurrency: Optional[int] = None  # requests in flight (default 8)
     llm_timeout_s: Optional[float] = None  # per request (default 30)
     # host loop
