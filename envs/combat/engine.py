@@ -78,7 +78,7 @@ def spawn(table: RaceTable, pos: jax.Array, utype: jax.Array) -> Units:
         health=jnp.asarray(table.max_health)[utype],
         shield=jnp.asarray(table.max_shield)[utype],
         cooldown=jnp.zeros(utype.shape),
-        energy=jnp.where(is_healer, U.MEDIVAC_START_ENERGY, 0.0),
+        energy=jnp.where(is_healer, U.MEDIVAC_START_ENERGY, 0.0).astype(jnp.float32),
         since_damage=jnp.full(utype.shape, U.SHIELD_REGEN_DELAY),
         utype=utype,
     )

@@ -331,7 +331,8 @@ class CombatEnv:
         dense = self.dense_reward(state.internal.units, internal.units, won)
         outcome = jnp.where(won, 1.0, jnp.where(lost, -1.0, 0.0))
         sparse = jnp.where(terminated, outcome, jnp.where(truncated, self.timeout_reward, 0.0))
-        reward = sparse if self.reward_kind == "sparse" else dense
+        # float32 without a weak type, as reset's: else a carried EnvState recompiles once
+        reward = (sparse if self.reward_kind == "sparse" else dense).astype(jnp.float32)
 
         avail = self.avail_actions(internal.units)
         obs = self.observe(internal.units, avail)

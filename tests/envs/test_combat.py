@@ -297,3 +297,19 @@ def test_shields_absorb_then_regenerate_and_medivac_heals():
     np.testing.assert_allclose(float(new.health[1]), 20 + gain, rtol=1e-5)
     assert bool(fired[0]) and int(target[0]) == 1
     assert float(new.energy[0]) < U.MEDIVAC_START_ENERGY
+
+
+@pytest.mark.parametrize("name,kwargs", [("terran_5_vs_5", {}), ("protoss_5_vs_5", {"reward": "dense"}),
+                                         ("zerg_5_vs_5", {}), ("halfcheetah_2x3", {}),
+                                         ("toy_continuous", {}), ("toy_discrete", {})])
+def test_step_returns_the_types_reset_returns(name, kwargs):
+    """dtype, shape and weak type of every EnvState leaf are the same after reset and after step,
+    so a carried state (lax.scan, or a host loop feeding it back) never retraces (traced only)."""
+    env = envs.make(name, **kwargs)
+    s0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    action = (jax.ShapeDtypeStruct((env.num_agents,), jnp.int32) if env.discrete
+              else jax.ShapeDtypeStruct((env.num_agents, env.action_size), jnp.float32))
+    s1 = jax.eval_shape(env.step, s0, action)
+    avals = lambda s: jax.tree_util.tree_map(lambda x: (x.dtype, x.shape, x.weak_type), s)  # noqa: E731
+    assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(s1)
+    assert avals(s0) == avals(s1)
