@@ -2,7 +2,7 @@
 trained on one MaMuJoCo task and one combat scenario at a reduced budget; prints the ordering.
 
 A regression smoke test, not a result: at this budget the ordering is noisy. Each (task, variant)
-trains `--seeds` seeds vmapped in one jit (the trainer's own `Runner`), then the final actors are
+trains `--seeds` seeds vmapped in one jit (the host loop's `Runner`), then the final actors are
 evaluated on `--eval-envs` fresh episodes (stochastic policy, one episode per env): the score is
 the dense episode return on MaMuJoCo and the win rate (%) on the combat grid. The learning curve
 is the training episode return (dense return of the episodes finished in each iteration).
@@ -30,7 +30,7 @@ import numpy as np
 from envs.core import ACTION_BOUND
 from imap_jax import algorithms
 from imap_jax.config import parse_overrides
-from imap_jax.train import Runner
+from imap_jax.host import Runner
 
 DEFAULT_ENVS = ("halfcheetah_2x3", "protoss_5_vs_5")
 # runs that are a variant plus config overrides (not a separate Variant record)

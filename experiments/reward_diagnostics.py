@@ -3,6 +3,7 @@
 Every `DIAG_EVERY` iterations (default: every host chunk) this collects one rollout batch per seed
 under the current policy (the training state is not changed) and prints, per seed:
 
+- `adv/prop42_gap`, `rm/decomp_gap`: Proposition 4.2's residuals (`Trainer.advantages`, as in training).
 - `corr(R, r_env)`: correlation over steps of the implicit global reward `R_t` with the env's
   dense step reward (which no learner sees under sparse rewards; it is recovered from the dense
   episode return the env reports). Near 1: the reward model ranks steps as the task does.
@@ -32,8 +33,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
-from imap_jax import advantages  # noqa: E402
-from imap_jax.config import parse_overrides  # noqa: E402
+from imap_jax.config import parse_overrides, split_keys  # noqa: E402
 from imap_jax.host import run  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
 
@@ -59,20 +59,15 @@ def _corr(x, y, mask):
 
 
 def make_diagnose(trainer: Trainer):
-    cfg = trainer.config
-
     def diagnose(state):
         """One seed's state -> dict of scalars / `[N]` per-agent arrays."""
         _, _, traj, _ = trainer.collect_from(state.params.actor, state.rollout, state.key)
         rewards = trainer.source.rewards(state.rm_state, traj)
         r_env, valid = dense_step_reward(traj)
-        _, value = trainer._values(state.params.critic, state.value_norm, traj.global_state)
-        _, next_value = trainer._values(state.params.critic, state.value_norm, traj.next_global_state)
-        adv_tot, adv_local, _ = advantages.dual_advantages(
-            rewards, value, next_value, traj.terminated, traj.truncated, cfg.gamma, cfg.gae_lambda,
-            cfg.local_delta)
+        adv = trainer.advantages(state.params.critic, state.value_norm, traj, rewards)
+        adv_tot, adv_local = adv.adv_tot, adv.adv_local
         out = {"corr_R_env": _corr(rewards.global_reward, r_env, valid),
-               "R_std": jnp.std(rewards.global_reward), "A_tot_std": jnp.std(adv_tot)}
+               "R_std": jnp.std(rewards.global_reward), "A_tot_std": jnp.std(adv_tot), **adv.checks}
         if rewards.local_reward is not None:
             n = rewards.local_reward.shape[-1]
             per = lambda f: jnp.stack([f(i) for i in range(n)])  # noqa: E731
@@ -89,14 +84,9 @@ def make_diagnose(trainer: Trainer):
 
 
 def main(argv):
-    every, overrides = None, []
-    for arg in argv:
-        if arg.lower().startswith("diag_every="):
-            every = int(arg.split("=", 1)[1])
-        else:
-            overrides.append(arg)
+    own, overrides = split_keys(argv, ("diag_every",))
     cfg = parse_overrides(list(REDUCED_BUDGET) + ["ALGO=imap"] + overrides)
-    every = every or cfg.chunk_iters
+    every = int(own["diag_every"]) if "diag_every" in own else cfg.chunk_iters
     out = Path("runs") / f"reward_diagnostics_{time.strftime('%Y%m%d_%H%M%S', time.gmtime())}"
     diagnose = make_diagnose(Trainer(cfg))
     log_path = out / "diagnostics.jsonl"

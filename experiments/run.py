@@ -116,15 +116,12 @@ def machine() -> str:
 
 def parse(args: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
     """Split `KEY=value` args into experiment options and Config overrides."""
-    opts, overrides = {}, []
-    for arg in args:
-        if "=" not in arg:
-            raise SystemExit(f"argument {arg!r} is not KEY=value")
-        key, value = arg.split("=", 1)
-        if key.strip().lower() in EXPERIMENT_KEYS:
-            opts[key.strip().lower()] = value.strip()
-        else:
-            overrides.append(arg)
+    from imap_jax.config import ConfigError, split_keys
+
+    try:
+        opts, overrides = split_keys(args, EXPERIMENT_KEYS)
+    except ConfigError as err:
+        raise SystemExit(str(err)) from None
     budget = opts.setdefault("budget", "reduced")
     if budget not in BUDGETS:
         raise SystemExit(f"BUDGET={budget} is unknown; use one of {', '.join(BUDGETS)}.")
@@ -152,6 +149,7 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
                 eval_episodes: int) -> List[Dict[str, object]]:
     """Train every seed of one (task, entry); `-> one results row per seed`."""
     from imap_jax import host
+    from imap_jax.checkpoint import METRICS_FILE, config_of
     from imap_jax.config import parse_overrides
     from imap_jax.evaluate import make_evaluator
     from imap_jax.train import Trainer
@@ -175,9 +173,9 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
     resume = (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir())
     if resume:
         print(f"  resuming {run_dir}", flush=True)
-        config = host.config_of(run_dir)
+        config = config_of(run_dir)
     summary = host.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
-    rows = [json.loads(line) for line in (run_dir / host.METRICS_FILE).read_text().splitlines()]
+    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
     train_steps = [r["env_steps"] for r in rows]
     train_curve = np.array([[np.nan if v is None else v for v in r[host.RETURN_KEY + "_per_seed"]]
                             for r in rows]).T

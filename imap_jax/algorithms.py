@@ -5,9 +5,8 @@
 The training loop (`train.py`) reads these fields and never branches on variant names:
 - `env_reward`: which reward the env emits ('sparse' for every sparse-reward method; the judges
   always see the episode's summed env reward).
-- `reward_source` picks an entry of `REWARD_SOURCES`: a factory `(env, config) -> source` whose
-  object provides `uses_preferences`, `has_local`, `init(key)`, `update_step(state, episodes_a, episodes_b,
-  p_a_better, valid) -> (state, metrics)` and `rewards(state, traj) -> RewardOut`.
+- `reward_source` picks an entry of `REWARD_SOURCES`: a factory `(env, config) -> RewardSource`
+  (the protocol below: `init`, `update_step` and `rewards`, the same arguments for every source).
 - `advantage`: 'global' (every actor gets A_tot) or 'local' (actor i gets A^loc_i; needs a source
   with local rewards).
 - `policy_loss` picks an entry of `ppo.POLICY_LOSSES`.
@@ -19,12 +18,14 @@ Online-IPL) its function to `ppo.POLICY_LOSSES`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict
+from typing import Any, Callable, Dict, Optional, Protocol, Tuple, runtime_checkable
 
+import jax
 import jax.numpy as jnp
 
 from imap_jax.bt_reward_model import BTRewardModel
 from imap_jax.reward_model import IPLRewardModel, RewardOut
+from imap_jax.rollout import EpisodeBatch, Transition
 
 
 @dataclass(frozen=True)
@@ -37,18 +38,47 @@ class Variant:
     description: str = ""
 
 
+Transitions = Tuple[jax.Array, jax.Array, jax.Array]   # (obs [M, N, O], action [M, N, ...], global_state [M, S])
+
+
+@runtime_checkable
+class RewardSource(Protocol):
+    """Where a variant's rewards come from: the env, or a reward model trained on preferences.
+
+    The trainer calls `update_step` RM_STEPS times per iteration (a `lax.scan`) on minibatches of
+    labelled pairs, then `rewards` on the rollout batch; every source takes the same arguments.
+    """
+
+    uses_preferences: bool   # trained on labelled pairs (the trainer samples and labels them)
+    has_local: bool          # `rewards` gives local rewards r_i and weights w_i (local advantages)
+    uses_transitions: bool   # `update_step` reads `transitions` (else it is given None)
+
+    def init(self, key: jax.Array) -> Any:
+        """The source's state (a pytree; `()` for none)."""
+
+    def update_step(self, state: Any, episodes_a: EpisodeBatch, episodes_b: EpisodeBatch,
+                    p_a_better: jax.Array, valid: jax.Array,
+                    transitions: Optional[Transitions] = None) -> Tuple[Any, Dict[str, jax.Array]]:
+        """One update on a minibatch of P pairs (`episodes_* [P, L, ...]`, `p_a_better`, `valid [P]`)
+        and, when `uses_transitions`, M collected transitions: `-> (state, metrics of [] arrays)`."""
+
+    def rewards(self, state: Any, traj: Transition) -> RewardOut:
+        """The rewards of a rollout batch `[T, E, ...]`."""
+
+
 class EnvRewardSource:
     """The env's own reward (sparse or dense) as the global reward; no model, no local rewards."""
 
     uses_preferences = False
     has_local = False
+    uses_transitions = False
 
     def init(self, key):
         del key
         return ()
 
-    def update_step(self, state, episodes_a, episodes_b, p_a_better, valid):
-        del episodes_a, episodes_b, p_a_better, valid
+    def update_step(self, state, episodes_a, episodes_b, p_a_better, valid, transitions=None):
+        del episodes_a, episodes_b, p_a_better, valid, transitions
         return state, {}
 
     def rewards(self, state, traj) -> RewardOut:
@@ -56,7 +86,7 @@ class EnvRewardSource:
         return RewardOut(traj.reward, None, None, None, jnp.zeros_like(traj.reward))
 
 
-REWARD_SOURCES: Dict[str, Callable] = {
+REWARD_SOURCES: Dict[str, Callable[[Any, Any], RewardSource]] = {
     "sparse": lambda env, config: EnvRewardSource(),
     "dense": lambda env, config: EnvRewardSource(),
     "implicit_ipl": IPLRewardModel,
@@ -81,7 +111,7 @@ _ALL = (
 VARIANTS: Dict[str, Variant] = {v.name: v for v in _ALL}
 
 
-def make_reward_source(variant: Variant, env, config):
+def make_reward_source(variant: Variant, env, config) -> RewardSource:
     """Instantiate the variant's reward source."""
     if variant.reward_source not in REWARD_SOURCES:
         raise KeyError(f"reward source {variant.reward_source!r} of ALGO={variant.name} is not registered")

@@ -71,6 +71,7 @@ class BTRewardModel:
 
     uses_preferences = True
     has_local = False
+    uses_transitions = False
 
     def __init__(self, env, config, ensemble_size: int = ENSEMBLE_SIZE):
         self.env = env
@@ -115,8 +116,9 @@ class BTRewardModel:
                        "rm/valid_pairs": jnp.sum(valid).astype(jnp.float32)}
 
     def update_step(self, state: BTState, episodes_a: EpisodeBatch, episodes_b: EpisodeBatch,
-                    p_a_better, valid):
-        """One Adam step of every member on the same minibatch of pairs."""
+                    p_a_better, valid, transitions=None):
+        """One Adam step of every member on the same minibatch of pairs (no transitions read)."""
+        del transitions
         (_, metrics), grads = jax.value_and_grad(self.loss, has_aux=True)(
             state.params, episodes_a, episodes_b, p_a_better, valid)
         updates, opt = self.tx.update(grads, state.opt)

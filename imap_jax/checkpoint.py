@@ -1,4 +1,11 @@
-"""Checkpoints with orbax: atomic writes, the last K kept, resume from a run directory.
+"""A run directory: its file names, its config.json, checkpoints with orbax (atomic writes, the
+last K kept) and the exported actor.
+
+    <run_dir>/config.json       the Config (`run_record`; read back with `config_of`)
+    <run_dir>/metrics.jsonl     one line per iteration (the host loop, `imap_jax.host`)
+    <run_dir>/tb/               TensorBoard scalars
+    <run_dir>/checkpoints/<it>  the whole TrainState of every seed
+    <run_dir>/actor.msgpack     the actor parameters alone (`imap_jax.load_policy`)
 
 A checkpoint holds the whole carried training state (a pytree of arrays: parameters, optimiser
 states, env states, buffers, keys) plus small JSON metadata (iteration, config), so that a
@@ -21,7 +28,37 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from imap_jax.config import Config
+
 META_NAME = "meta.json"
+CKPT_DIR = "checkpoints"
+TB_DIR = "tb"
+METRICS_FILE = "metrics.jsonl"
+CONFIG_FILE = "config.json"
+ENV_PHYSICS_KEY = "env_physics"  # config.json: the physics backend the run used (MaMuJoCo)
+
+
+class ResumeError(RuntimeError):
+    """A run directory that cannot be resumed or read (no config or no checkpoint)."""
+
+
+def run_record(config: Config, env) -> Dict[str, Any]:
+    """config.json's contents: the Config, and what its defaults resolved to on this machine
+    (`env_physics`: "native" or the MJX preset that `physics="auto"` picked)."""
+    return {**config.to_dict(), ENV_PHYSICS_KEY: getattr(env, "physics", None)}
+
+
+def config_of(run_dir: os.PathLike) -> Config:
+    """The Config a run directory was started with (its config.json); a resumed run keeps the
+    physics engine it began on. Raises `ResumeError` when there is no config.json."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise ResumeError(f"{run_dir} has no {CONFIG_FILE}; is it a run directory?")
+    saved = json.loads(path.read_text())
+    options = dict(saved.get("env_options", {}))
+    if saved.get(ENV_PHYSICS_KEY) and "physics" not in options:
+        options["physics"] = saved[ENV_PHYSICS_KEY]
+    return Config.from_dict({**saved, "env_options": options})
 
 
 class Checkpointer:

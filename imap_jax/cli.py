@@ -12,13 +12,21 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import List, Optional
+from pathlib import Path
+from typing import List, Optional, Tuple
 
-from imap_jax.config import ConfigError, parse_overrides
+from imap_jax.config import ConfigError, parse_overrides, split_keys
 
 USAGE = ("usage: python -m imap_jax train|sweep [KEY=value ...]   (e.g. ENV=halfcheetah SEEDS=5)\n"
          "       python -m imap_jax train RESUME=<run dir>   |   python -m imap_jax eval RUN=<run dir> EPISODES=10")
 SWEEP_DEFAULT_SEEDS = 5
+RESUME_KEY = "resume"
+
+
+def split_resume(overrides: List[str]) -> Tuple[Optional[str], List[str]]:
+    """Pull `RESUME=<run dir>` out of the overrides: `-> (run dir or None, the rest)`."""
+    own, rest = split_keys(overrides, (RESUME_KEY,))
+    return own.get(RESUME_KEY) or None, rest
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -34,20 +42,47 @@ def main(argv: Optional[List[str]] = None) -> int:
     if command not in ("train", "sweep"):
         print(f"unknown command {command!r}; {USAGE}", file=sys.stderr)
         return 2
-    if command == "sweep" and not any(o.lower().startswith("seeds=") for o in overrides):
-        overrides = overrides + [f"SEEDS={SWEEP_DEFAULT_SEEDS}"]
-    if command == "sweep" and any("," in o.partition("=")[2] for o in overrides):
-        from imap_jax import sweep   # a grid of hyperparameters x seeds in one compiled call
-
-        return sweep.main(overrides)
-    from imap_jax import host  # checkpoints, RESUME=<run dir>, NaN stop, TensorBoard (docs/runs.md)
-
-    if host.split_resume(overrides)[0]:
-        return host.main([o for o in overrides if not o.lower().startswith("seeds=")]
-                         if command == "sweep" else overrides)
     try:
-        config = parse_overrides(overrides)
+        resume_dir, overrides = split_resume(overrides)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
-    return host.main(overrides)
+    if command == "sweep" and not resume_dir and not split_keys(overrides, ("seeds",))[0]:
+        overrides = overrides + [f"SEEDS={SWEEP_DEFAULT_SEEDS}"]
+    if command == "sweep" and not resume_dir and any("," in o.partition("=")[2] for o in overrides):
+        from imap_jax import sweep   # a grid of hyperparameters x seeds in one compiled call
+
+        return sweep.main(overrides)
+    return train(overrides, resume_dir)
+
+
+def train(overrides: List[str], resume_dir: Optional[str] = None) -> int:
+    """`train` (and a one-point `sweep`): parse the config once, run or resume it through the host
+    loop (checkpoints, NaN stop, TensorBoard; docs/runs.md), print the summary. Exit codes 0 ok,
+    1 stopped on a non-finite loss, 2 bad configuration or run directory."""
+    from imap_jax import host
+    from imap_jax.checkpoint import ResumeError, config_of
+
+    try:
+        if resume_dir:
+            if overrides:
+                raise ConfigError(f"RESUME continues a run with its saved config; drop {' '.join(overrides)}.")
+            config, run_dir = config_of(Path(resume_dir)), Path(resume_dir)
+        else:
+            config, run_dir = parse_overrides(overrides), None
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    except ResumeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        summary = host.run(config, run_dir, resume=bool(resume_dir))
+    except (ConfigError, ResumeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except host.NonFiniteLoss as err:
+        print(f"stopped: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: v for k, v in summary.items() if k != "curve"}, indent=2))
+    return 0

@@ -1,4 +1,5 @@
-"""One frozen, validated run configuration; `KEY=value` overrides from the command line.
+"""One frozen, validated run configuration; `KEY=value` overrides from the command line (the
+one `KEY=value` parser, `key_value`, serves every command: train, sweep, eval, experiments).
 
     cfg = parse_overrides(["ENV=halfcheetah", "ALGO=imap", "SEEDS=5"])   # -> Config
     cfg.num_iterations, cfg.batch_size, cfg.num_minibatches               # derived, computed once
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import envs
 
@@ -209,6 +210,15 @@ class Config:
         out["env_options"] = dict(self.env_options)
         return out
 
+    @classmethod
+    def from_dict(cls, saved: Dict[str, Any]) -> "Config":
+        """The Config of a `to_dict()` (e.g. a run directory's config.json), validated again.
+        Derived fields and keys that are not Config fields (e.g. `env_physics`) are ignored."""
+        init_fields = {f.name for f in dataclasses.fields(cls) if f.init}
+        values = {k: v for k, v in saved.items() if k in init_fields}
+        values["env_options"] = tuple(sorted(dict(saved.get("env_options", {})).items()))
+        return cls(**values)
+
     def replace(self, **changes) -> "Config":
         """A new validated Config with some fields changed."""
         init_fields = {f.name for f in dataclasses.fields(self) if f.init}
@@ -259,6 +269,29 @@ def _env_value(text: str) -> Any:
     return text
 
 
+def key_value(arg: str) -> Tuple[str, str]:
+    """The one `KEY=value` parser of every command line: `"Lr = 3e-4"` -> `("lr", "3e-4")` (key
+    lower-cased, both stripped). Raises ConfigError for an argument without `=`."""
+    if "=" not in arg:
+        raise ConfigError(f"argument {arg!r} is not KEY=value; write e.g. ENV=halfcheetah.")
+    key, value = arg.split("=", 1)
+    return key.strip().lower(), value.strip()
+
+
+def split_keys(args: Sequence[str], keys: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
+    """Pull the `KEY=value` arguments whose key (any case) is one of `keys` out of `args`:
+    `-> ({key: value}, the other arguments unchanged)`; a later value wins."""
+    own: Dict[str, str] = {}
+    rest: List[str] = []
+    for arg in args:
+        name, value = key_value(arg)
+        if name in keys:
+            own[name] = value
+        else:
+            rest.append(arg)
+    return own, rest
+
+
 def parse_overrides(args: Sequence[str], base: Optional[Config] = None) -> Config:
     """Build a Config from `KEY=value` strings (case-insensitive keys).
 
@@ -269,17 +302,14 @@ def parse_overrides(args: Sequence[str], base: Optional[Config] = None) -> Confi
     changes: Dict[str, Any] = {}
     env_options = dict(base.env_options) if base is not None else {}
     for arg in args:
-        if "=" not in arg:
-            raise ConfigError(f"argument {arg!r} is not KEY=value; write e.g. ENV=halfcheetah.")
-        key, value = arg.split("=", 1)
-        name = key.strip().lower()
+        name, value = key_value(arg)
         if name.startswith(ENV_PREFIX) and name != "env_options":
             env_options[name[len(ENV_PREFIX):]] = _env_value(value)
             continue
         if name not in init_fields or name == "env_options":
             close = sorted(k.upper() for k in init_fields if k[:3] == name[:3])
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
-            raise ConfigError(f"{key.upper()} is not a config key{hint}; see docs/trainer.md for the list.")
+            raise ConfigError(f"{name.upper()} is not a config key{hint}; see docs/trainer.md for the list.")
         changes[name] = _convert(value, defaults[name].default, name)
     changes["env_options"] = tuple(sorted(env_options.items()))
     if base is not None:

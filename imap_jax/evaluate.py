@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import ACTION_BOUND
-from imap_jax.checkpoint import Checkpointer
+from imap_jax.checkpoint import CKPT_DIR, Checkpointer, ResumeError, config_of
+from imap_jax.config import ConfigError, key_value
 
 DEFAULT_EPISODES = 10
 WON_KEY = "won"
@@ -85,7 +86,6 @@ def make_evaluator(env, policy, episodes: int):
 
 def load_checkpoint(run_dir: Path, step: Optional[int] = None):
     """`-> (config, trainer, TrainState with a leading seed axis, iteration)` of a run dir."""
-    from imap_jax.host import CKPT_DIR, ResumeError, config_of
     from imap_jax.train import Trainer
 
     config = config_of(run_dir)
@@ -244,12 +244,10 @@ def render_video(trainer, actor_params, path: Path, seed: int = 0, size=DEFAULT_
 
 
 def _parse(args: List[str]) -> Dict[str, str]:
-    out = {}
-    for arg in args:
-        if "=" not in arg:
-            raise ValueError(f"argument {arg!r} is not KEY=value. {USAGE}")
-        key, value = arg.split("=", 1)
-        out[key.strip().lower()] = value.strip()
+    try:
+        out = dict(key_value(arg) for arg in args)
+    except ConfigError as err:
+        raise ValueError(f"{err} {USAGE}") from None
     unknown = set(out) - set(KEYS)
     if unknown:
         raise ValueError(f"unknown key(s) {', '.join(sorted(k.upper() for k in unknown))}. {USAGE}")
@@ -261,8 +259,6 @@ def _parse(args: List[str]) -> Dict[str, str]:
 
 
 def main(args: List[str]) -> int:
-    from imap_jax.host import ResumeError
-
     try:
         opts = _parse(args)
         if "video" in opts and platform.system() == "Linux":

@@ -1,10 +1,14 @@
-"""The host loop you can trust: checkpoints, resume, a NaN guard, JSON lines and TensorBoard.
+"""The host loop you can trust: chunks, host labels, checkpoints, resume, the NaN stop, JSON
+lines and TensorBoard. (The compiled side is `imap_jax.train`; the command line `imap_jax.cli`.)
 
     summary = run(config, run_dir)                 # a fresh run
     summary = run(config_of(run_dir), run_dir, resume=True)   # continue a killed run
 
 What it adds to the compiled training pieces of `imap_jax.train`:
 
+- The runner (`Runner`): the Trainer's pieces jitted and vmapped over seeds; an iteration is
+  one compiled chunk, or with a host judge (JUDGE=llm, SPLIT_UPDATE=true) collect -> the judge
+  on the host (`_host_labels`, numpy) -> learn, with the judge's counters in the metrics.
 - Checkpoints (`imap_jax.checkpoint`, orbax): chunks end on multiples of `CKPT_EVERY` iterations
   and at the end of the run; each such boundary saves the whole carried `TrainState` of every
   seed atomically into `<run_dir>/checkpoints/<iteration>`, keeping the newest `CKPT_KEEP`, and
@@ -13,11 +17,11 @@ What it adds to the compiled training pieces of `imap_jax.train`:
   back to the checkpointed iteration (lines written after it are recomputed, never duplicated)
   and appended to; TensorBoard purges events past it. 2 + 2 iterations with a restart in
   between give bitwise the same parameters as 4 straight (tests/imap_jax/test_checkpoint_resume.py).
-- NaN guard, inside the compiled step: an iteration whose losses are non-finite or above
-  `LOSS_LIMIT` in magnitude, or whose new parameters are non-finite, is not applied (the carried
-  state stays the last good one) and reports `finite = 0`. The host loop then stops with
-  `NonFiniteLoss` naming the iteration, the seed and the offending losses; no checkpoint is
-  written after it, so the newest one on disk is the last good one.
+- NaN stop: the guard inside the compiled iteration (`train.Trainer.learn`) rejects an update
+  whose losses are non-finite or above `LOSS_LIMIT` in magnitude, or whose new parameters are
+  non-finite (the learned state stays the last good one), and reports `finite = 0`. The host
+  loop then stops with `NonFiniteLoss` naming the iteration, the seed and the offending losses;
+  no checkpoint is written after it, so the newest one on disk is the last good one.
 - Sharding: the seed axis of the state lives on a `jax.sharding` mesh over this process's
   devices (`imap_jax.parallel`), so `SEEDS=N` splits over GPUs unchanged; one device is plain
   vmap. Multi-host: see docs/runs.md.
@@ -28,23 +32,20 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imap_jax import parallel
-from imap_jax.checkpoint import Checkpointer, save_actor, write_json_atomic
+from imap_jax import parallel, preferences
+from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this module's API too)
+    CKPT_DIR, CONFIG_FILE, METRICS_FILE, TB_DIR, Checkpointer, ResumeError, config_of, run_record,
+    save_actor, write_json_atomic,
+)
 from imap_jax.config import Config
-from imap_jax.train import Runner, Trainer
+from imap_jax.train import FINITE_KEY, LOSS_MARK, Trainer, TrainState
 
-FINITE_KEY = "finite"
-LOSS_MARK = "loss"          # metrics whose name contains this are the guarded losses
-CKPT_DIR = "checkpoints"
-TB_DIR = "tb"
-METRICS_FILE = "metrics.jsonl"
-CONFIG_FILE = "config.json"
 RETURN_KEY = "train/episode_return"
 
 
@@ -62,80 +63,78 @@ class NonFiniteLoss(RuntimeError):
     """Raised by the host loop when an iteration's loss is NaN/inf or exploded."""
 
 
-class ResumeError(RuntimeError):
-    """A run directory that cannot be resumed (no config or no checkpoint)."""
+# -- the runner: compiled, vmapped-over-seeds iterations, host labels between collect and learn --
+
+def _host_labels(trainer: Trainer, state: TrainState, pairs):
+    """Run the host judge on every pair of every seed (numpy in, numpy out)."""
+    index = state.rollout.index
+    feats_a, feats_b, ret_a, ret_b = jax.device_get(jax.vmap(preferences.pair_inputs)(index, pairs))
+    shape = ret_a.shape
+    flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
+    inputs = [flat(x) for x in (feats_a, feats_b, ret_a, ret_b)]
+    if trainer.uses_pref_buffer:   # with P, only usable pairs go to the judge (each labelled once)
+        keep = np.asarray(jax.device_get(pairs.usable)).reshape(-1)
+        p, valid = np.full(keep.shape, 0.5, np.float32), np.zeros(keep.shape, bool)
+        if keep.any():
+            p_kept, valid_kept = _judge_call(trainer, [x[keep] for x in inputs])
+            p[keep], valid[keep] = np.asarray(p_kept, np.float32), np.asarray(valid_kept, bool)
+    else:
+        p, valid = _judge_call(trainer, inputs)
+    return (jnp.asarray(np.asarray(p, np.float32).reshape(shape)),
+            jnp.asarray(np.asarray(valid, bool).reshape(shape)))
 
 
-# -- inside jit ----------------------------------------------------------------------------------
-
-def update_is_finite(metrics: Dict[str, jax.Array], params: Any, loss_limit: float) -> jax.Array:
-    """`[]` bool: every loss metric finite with |loss| <= loss_limit, every parameter finite."""
-    ok = jnp.array(True)
-    for name, value in metrics.items():
-        if LOSS_MARK in name:
-            ok &= jnp.all(jnp.isfinite(value)) & jnp.all(jnp.abs(value) <= loss_limit)
-    for leaf in jax.tree_util.tree_leaves(params):
-        ok &= jnp.all(jnp.isfinite(leaf))
-    return ok
+def _judge_call(trainer: Trainer, inputs):
+    """The host judge (numpy) or an in-jit judge vmapped, on flat `(feats_a, feats_b, ret_a, ret_b)`."""
+    if trainer.judge.host:
+        return trainer.judge.fn(*inputs)
+    return jax.vmap(trainer.judge.fn)(*inputs)
 
 
-def guard(step: Callable, loss_limit: float) -> Callable:
-    """Wrap `step(state, *args) -> (new_state, metrics)` so a bad update keeps `state`.
-
-    The returned metrics gain `finite` (1.0 applied, 0.0 rejected)."""
-
-    def guarded(state, *args):
-        new_state, metrics = step(state, *args)
-        ok = update_is_finite(metrics, new_state.params, loss_limit)
-        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), new_state, state)
-        return kept, dict(metrics, **{FINITE_KEY: ok.astype(jnp.float32)})
-
-    return guarded
+def host_judge_metrics(judge, num_seeds: int) -> Dict[str, jax.Array]:
+    """The host judge's counters of its last call (e.g. `judge/fallbacks`), as `[num_seeds]`
+    arrays beside the iteration's metrics; empty for judges that keep none (`log_metrics`)."""
+    log = getattr(judge.fn, "log_metrics", None)
+    if log is None:
+        return {}
+    return {name: jnp.full((num_seeds,), value, jnp.float32) for name, value in log().items()}
 
 
-class GuardedRunner(Runner):
-    """`train.Runner` whose iterations go through `guard` (fused chunks and the host-judge path)."""
+class Runner:
+    """The compiled, vmapped-over-seeds pieces of `train.Trainer` for the host loop; every
+    iteration is guarded inside jit (`Trainer.learn`), on both paths of `run_iterations`."""
 
     def __init__(self, config: Config):
-        super().__init__(config)
+        self.config = config
+        self.trainer = Trainer(config)
         t = self.trainer
-        self._guarded_iteration = guard(t.iteration, config.loss_limit)
-        self.learn = jax.jit(jax.vmap(guard(t.learn, config.loss_limit)), donate_argnums=0)
+        self.init = jax.jit(jax.vmap(t.init))
+        self._chunks = {}
+        self.collect = jax.jit(jax.vmap(t.collect), donate_argnums=0)
+        self.learn = jax.jit(jax.vmap(t.learn), donate_argnums=0)
+
+    def keys(self):
+        return jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.seeds)
 
     def run_iterations(self, state, n: int):
+        """Advance every seed by `n` iterations: one compiled chunk, or (a host judge: JUDGE=llm,
+        SPLIT_UPDATE=true) n rounds of collect -> host labels -> learn.
+        `-> (state, metrics dict of [seeds, n])`."""
         t = self.trainer
-        if t.host_judge:
-            return super().run_iterations(state, n)
-        if n not in self._chunks:
-            body = lambda s: jax.lax.scan(lambda c, _: self._guarded_iteration(c), s, None, length=n)  # noqa: E731
-            self._chunks[n] = jax.jit(jax.vmap(body), donate_argnums=0)
-        return self._chunks[n](state)
+        if not t.host_judge:
+            if n not in self._chunks:
+                self._chunks[n] = jax.jit(jax.vmap(lambda s: t.chunk(s, n)), donate_argnums=0)
+            return self._chunks[n](state)
+        history = []
+        for _ in range(n):
+            state, traj, pairs = self.collect(state)
+            p, valid = _host_labels(t, state, pairs)
+            state, metrics = self.learn(state, traj, pairs, p, valid)
+            history.append(dict(metrics, **host_judge_metrics(t.judge, self.config.seeds)))
+        return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
 
 
 # -- run directories -----------------------------------------------------------------------------
-
-ENV_PHYSICS_KEY = "env_physics"  # config.json: the physics backend the run used (MaMuJoCo)
-
-
-def run_record(config: Config, env) -> Dict[str, Any]:
-    """config.json's contents: the Config, and what its defaults resolved to on this machine
-    (`env_physics`: "native" or the MJX preset that `physics="auto"` picked)."""
-    return {**config.to_dict(), ENV_PHYSICS_KEY: getattr(env, "physics", None)}
-
-
-def config_of(run_dir: Path) -> Config:
-    """The Config a run directory was started with (from its config.json)."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise ResumeError(f"{run_dir} has no {CONFIG_FILE}; is it a run directory?")
-    saved = json.loads(path.read_text())
-    init_fields = {f for f, v in Config.__dataclass_fields__.items() if v.init}
-    options = dict(saved.get("env_options", {}))
-    if saved.get(ENV_PHYSICS_KEY) and "physics" not in options:
-        options["physics"] = saved[ENV_PHYSICS_KEY]  # a resumed run keeps the engine it began on
-    saved["env_options"] = tuple(sorted(options.items()))
-    return Config(**{k: v for k, v in saved.items() if k in init_fields})
-
 
 def _read_rows(path: Path, upto: int) -> List[Dict[str, Any]]:
     """metrics.jsonl rows with iteration <= upto (a torn last line is dropped)."""
@@ -220,12 +219,12 @@ def _place(state, sharding):
 
 def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, resume: bool = False,
         on_chunk: Optional[Callable[[Any, int], None]] = None, mesh=None,
-        runner: Optional[GuardedRunner] = None) -> Dict[str, Any]:
+        runner: Optional[Runner] = None) -> Dict[str, Any]:
     """Train `config.seeds` seeds (sharded over `mesh`, default every device) in chunks.
 
     Writes `<run_dir>/{config.json, metrics.jsonl, tb/, checkpoints/, summary.json}`.
     `on_chunk(state, iteration)` runs after each chunk. With `resume=True` the run continues
-    from the newest checkpoint in `run_dir`. `runner`: a `GuardedRunner` of an equal config whose
+    from the newest checkpoint in `run_dir`. `runner`: a `Runner` of an equal config whose
     compiled chunks are reused (e.g. a run and its resumption in one process). Raises
     `NonFiniteLoss` on a bad update.
     """
@@ -238,7 +237,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     sharding = parallel.seed_sharding(mesh)
     if runner is not None and runner.config != config:
         raise ValueError("run(runner=...) needs a runner built from the same config")
-    runner = runner or GuardedRunner(config)
+    runner = runner or Runner(config)
     state = runner.init(jax.device_put(runner.keys(), sharding))
     ckpt = Checkpointer(run_dir / CKPT_DIR, keep=config.ckpt_keep)
     metrics_path = run_dir / METRICS_FILE
@@ -305,48 +304,4 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     return summary
 
 
-# -- command line (train / sweep) ------------------------------------------------------------------
-
-RESUME_KEY = "resume"
-
-
-def split_resume(overrides: List[str]) -> Tuple[Optional[str], List[str]]:
-    """Pull `RESUME=<run dir>` out of the overrides: `-> (run dir or None, the rest)`."""
-    resume, rest = None, []
-    for arg in overrides:
-        key, _, value = arg.partition("=")
-        if key.strip().lower() == RESUME_KEY:
-            resume = value.strip()
-        else:
-            rest.append(arg)
-    return resume, rest
-
-
-def main(overrides: List[str]) -> int:
-    """`train`/`sweep` from the CLI: parse, run (or resume), print the summary; exit codes
-    0 ok, 1 stopped on a non-finite loss, 2 bad configuration or run directory."""
-    import sys
-
-    from imap_jax.config import ConfigError, parse_overrides
-
-    resume_dir, overrides = split_resume(overrides)
-    try:
-        if resume_dir:
-            if overrides:
-                raise ConfigError(f"RESUME continues a run with its saved config; drop {' '.join(overrides)}.")
-            config, run_dir = config_of(Path(resume_dir)), Path(resume_dir)
-        else:
-            config, run_dir = parse_overrides(overrides), None
-        summary = run(config, run_dir, resume=bool(resume_dir))
-    except (ConfigError, ResumeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except NonFiniteLoss as err:
-        print(f"stopped: {err}", file=sys.stderr)
-        return 1
-    print(json.dumps({k: v for k, v in summary.items() if k != "curve"}, indent=2))
-    return 0
-
-
-__all__ = ["run", "main", "guard", "GuardedRunner", "NonFiniteLoss", "ResumeError", "config_of",
-           "split_resume", "update_is_finite", "Trainer"]
+__all__ = ["run", "Runner", "NonFiniteLoss", "ResumeError", "config_of", "host_judge_metrics"]

@@ -83,7 +83,7 @@ def load_policy(run_dir: os.PathLike, seed: int = 0, step: Optional[int] = None)
 
     `step=None` reads the newest exported actor (`actor.msgpack`); `step=<iteration>` reads that
     orbax checkpoint. Raises `FileNotFoundError` / `ValueError` with a sentence saying why."""
-    from imap_jax.host import CONFIG_FILE, config_of
+    from imap_jax.checkpoint import CONFIG_FILE, config_of
 
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG_FILE).exists():

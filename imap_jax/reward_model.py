@@ -107,10 +107,10 @@ class IPLRewardModel:
 
     uses_preferences = True
     has_local = True
-    has_v_step = True      # RM_V_DATA=rollout can feed its V-step collected transitions
 
     def __init__(self, env, config):
         self.env = env
+        self.uses_transitions = config.rm_v_data == "rollout"   # the V-step on collected transitions D
         self.gamma = config.gamma
         self.pref_gamma = config.gamma if config.pref_gamma is None else config.pref_gamma
         self.beta = config.beta

@@ -15,7 +15,8 @@ points, slot `p * S + s` = point `p`, seed `s`), `metrics.jsonl` (per iteration:
 training return), `actor.msgpack` (every slot's final actor; `imap_jax.load_policy(dir,
 seed=p * S + s)`), `summary.json` and `table.md` (final training return per point: mean +- std
 over seeds) and `final_return.png`. No checkpoints or resume: a sweep is one compiled run; the
-NaN guard of the host loop keeps a bad update out and the point is reported with `finite = 0`.
+NaN guard inside the compiled iteration keeps a bad update out and the point is reported with
+`finite = 0`.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imap_jax.config import Config, ConfigError, parse_overrides
+from imap_jax.config import Config, ConfigError, key_value, parse_overrides
 
 # Float keys read only inside the compiled math (no shapes, no Python branches); each is
 # checked by tracing every variant with all of them traced (tests/imap_jax/test_sweep.py).
@@ -46,9 +47,8 @@ def split_grid(overrides: Sequence[str]) -> Tuple[Dict[str, List[str]], List[str
     several values raises `ConfigError` saying why."""
     grid, rest = {}, []
     for arg in overrides:
-        key, sep, value = arg.partition("=")
-        name = key.strip().lower()
-        if not sep or "," not in value:
+        name, value = key_value(arg)
+        if "," not in value:
             rest.append(arg)
             continue
         values = [v.strip() for v in value.split(",") if v.strip()]
@@ -86,7 +86,6 @@ class SweepRunner:
     """Compiled, vmapped-over-(point, seed) training for a grid of `SWEEPABLE` values."""
 
     def __init__(self, config: Config, points: List[Dict[str, float]]):
-        from imap_jax.host import guard
         from imap_jax.train import Trainer
 
         self.config, self.points = config, points
@@ -106,9 +105,8 @@ class SweepRunner:
         self.init = jax.jit(jax.vmap(lambda key, v: trainer(v).init(key)))
         self._chunks = {}
 
-        def chunk(state, values, n):
-            step = guard(trainer(values).iteration, config.loss_limit)
-            return jax.lax.scan(lambda s, _: step(s), state, None, length=n)
+        def chunk(state, values, n):   # guarded iterations (Trainer.learn): finite = 0 on a bad update
+            return trainer(values).chunk(state, n)
 
         self._chunk = chunk
 
@@ -181,7 +179,8 @@ def run(config: Config, points: List[Dict[str, float]], run_dir: Optional[Path] 
     from tqdm import tqdm
 
     from imap_jax.checkpoint import save_actor, write_json_atomic
-    from imap_jax.host import CONFIG_FILE, METRICS_FILE, _chunk_length
+    from imap_jax.checkpoint import CONFIG_FILE, METRICS_FILE
+    from imap_jax.host import _chunk_length
 
     stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
     run_dir = Path(run_dir or Path(config.out_dir) / f"sweep_{config.env}_{config.algo}_{stamp}")

@@ -1,16 +1,20 @@
-"""The training function: `make_train(config) -> train(key)`, pure, one `lax.scan` over iterations.
+"""The compiled side of training: `Trainer` (every jit-able piece of a run), `TrainState`, and
+`make_train(config) -> train(key)`, pure, one `lax.scan` over iterations.
 
-One iteration (Algorithm 1), all inside `jit` by default:
+One iteration (Algorithm 1), all inside `jit`:
 
     collect: rollout (T steps x E envs) -> Transition [T, E]; finished episodes into the ring
              buffer; pairs of recent episodes sampled for the reward-model steps
-    label:   the judge labels the pairs (in jit; or on the host with JUDGE=llm / SPLIT_UPDATE=true)
+    label:   the judge labels the pairs (in jit; a host judge, JUDGE=llm or SPLIT_UPDATE=true,
+             labels them between `collect` and `learn` in the host loop, `imap_jax.host.Runner`)
     learn:   reward model (rm_steps x (Q-step, V-step)) -> rewards R_t, r_i -> critic values ->
-             dual advantages -> PPO epochs x minibatches -> metrics
+             dual advantages -> PPO epochs x minibatches -> metrics; then the NaN guard: an
+             update whose losses are non-finite or above LOSS_LIMIT, or whose new parameters are
+             non-finite, is not applied (`learn` returns its input state) and `finite` is 0
 
-`Trainer` exposes the pieces (`init`, `collect`, `learn`, `iteration`, `chunk`) so the host loop
-(`imap_jax.host.run`) can run chunks of iterations for progress bars, JSON-lines metrics and
-checkpoints of the carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at once.
+Nothing here touches files, clocks or the judge's host side: the host loop (`imap_jax.host`)
+runs chunks of these iterations for progress bars, JSON-lines metrics and checkpoints of the
+carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at once.
 """
 from __future__ import annotations
 
@@ -28,6 +32,8 @@ from imap_jax.rollout import (
 )
 
 TAPE_EPISODES = 2  # default tape length in episode lengths
+FINITE_KEY = "finite"   # metric: 1.0 the iteration's update was applied, 0.0 the guard rejected it
+LOSS_MARK = "loss"      # metrics whose name contains this are the guarded losses
 
 
 class TrainState(NamedTuple):
@@ -43,6 +49,36 @@ class TrainState(NamedTuple):
     pref: Any = ()         # preferences.PrefBuffer when PREF_BUFFER > 0; () (no leaves) otherwise
 
 
+class Advantages(NamedTuple):
+    """The critic's values and both advantage streams of a rollout batch (`Trainer.advantages`)."""
+
+    raw_value: jax.Array   # [T, E] V(s_t) as the critic outputs it (normalised with VALUE_NORM)
+    value: jax.Array       # [T, E] V(s_t) in reward units
+    adv_tot: jax.Array     # [T, E] A_tot: GAE of the global reward R_t
+    adv_local: Any         # [T, E, N] A^loc_i: GAE of the local rewards r_i; None without them
+    returns: jax.Array     # [T, E] A_tot + V(s_t), the critic's target
+    checks: Dict[str, jax.Array]   # Prop 4.2 residuals `adv/prop42_gap`, `rm/decomp_gap` ([]); {} without w_i
+
+
+def update_is_finite(metrics: Dict[str, jax.Array], params: Any, loss_limit: float) -> jax.Array:
+    """`[]` bool: every loss metric finite with |loss| <= loss_limit, every parameter finite."""
+    ok = jnp.array(True)
+    for name, value in metrics.items():
+        if LOSS_MARK in name:
+            ok &= jnp.all(jnp.isfinite(value)) & jnp.all(jnp.abs(value) <= loss_limit)
+    for leaf in jax.tree_util.tree_leaves(params):
+        ok &= jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
+def keep_if_finite(state, new_state, metrics: Dict[str, jax.Array], loss_limit: float):
+    """The NaN guard: `-> (new_state, metrics)` if the update is finite, else `(state, metrics)`;
+    the metrics gain `finite` (1.0 applied, 0.0 rejected)."""
+    ok = update_is_finite(metrics, new_state.params, loss_limit)
+    kept = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), new_state, state)
+    return kept, dict(metrics, **{FINITE_KEY: ok.astype(jnp.float32)})
+
+
 class Trainer:
     """Builds every compiled piece of a run from one Config."""
 
@@ -51,7 +87,7 @@ class Trainer:
         self.variant = algorithms.VARIANTS[config.algo]
         self.env = envs.make(config.env, reward=self.variant.env_reward, **config.env_kwargs)
         env = self.env
-        self.source = algorithms.make_reward_source(self.variant, env, config)
+        self.source: algorithms.RewardSource = algorithms.make_reward_source(self.variant, env, config)
         if self.variant.advantage == "local" and not self.source.has_local:
             raise ConfigError(
                 f"ALGO={config.algo} asks for local advantages but its reward source "
@@ -134,7 +170,6 @@ class Trainer:
         or, with P (`state.pref`), on minibatches sampled from P with `pref_key`."""
         rs = state.rollout
         max_len = self.env.episode_length
-        on_rollout = self.config.rm_v_data == "rollout" and getattr(self.source, "has_v_step", False)
         from_buffer = self.uses_pref_buffer
 
         def step(rm_state, xs):
@@ -144,8 +179,7 @@ class Trainer:
             else:
                 ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
                 ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
-            extra = (transitions,) if on_rollout else ()     # sources without a V-step take none
-            return self.source.update_step(rm_state, ep_a, ep_b, p, ok, *extra)
+            return self.source.update_step(rm_state, ep_a, ep_b, p, ok, transitions)
 
         if not self.source.uses_preferences:
             return state.rm_state, {}
@@ -153,7 +187,7 @@ class Trainer:
             slots, ok = preferences.pref_buffer_sample(state.pref, pref_key, pairs.a.shape)
             pairs, valid = pairs._replace(a=slots, b=slots), ok
         transitions = None
-        if on_rollout:   # the rollout batch [T, E] in rm_steps equal minibatches (remainder dropped)
+        if self.source.uses_transitions:   # the rollout [T, E] in rm_steps equal minibatches (remainder dropped)
             steps = self.config.rm_steps
             size = self.config.batch_size // steps
             split = lambda x: x.reshape((-1,) + x.shape[2:])[:steps * size].reshape((steps, size) + x.shape[2:])  # noqa: E731
@@ -162,12 +196,46 @@ class Trainer:
         rm_state, metrics = jax.lax.scan(step, state.rm_state, xs)
         return rm_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
-    def _values(self, critic_params, vn, global_state):
+    def values(self, critic_params, value_norm: ppo.ValueNorm, global_state):
+        """`global_state [T, E, S] -> (raw [T, E], value [T, E])`: the critic's output and its
+        denormalised value in reward units."""
         raw = jax.vmap(jax.vmap(lambda s: self.critic.apply(critic_params, s)))(global_state)
-        return raw, ppo.denormalize(vn, raw)
+        return raw, ppo.denormalize(value_norm, raw)
+
+    def advantages(self, critic_params, value_norm: ppo.ValueNorm, traj: Transition,
+                   rewards) -> Advantages:
+        """The critic's values and the dual advantages (Eq. 9-10) of a rollout batch `[T, E]`
+        under `rewards` (a `RewardOut`), with Proposition 4.2's checks where the source has
+        mixer weights: both gaps are zero only when R = sum_i w_i r_i + c_t holds (c_t from the
+        mixer bias alone; nonzero e.g. with MIXER=hyper)."""
+        cfg = self.config
+        raw_value, value = self.values(critic_params, value_norm, traj.global_state)
+        _, next_value = self.values(critic_params, value_norm, traj.next_global_state)
+        adv_tot, adv_local, returns = advantages.dual_advantages(
+            rewards, value, next_value, traj.terminated, traj.truncated, cfg.gamma, cfg.gae_lambda,
+            cfg.local_delta)
+        checks = {}
+        if rewards.weights is not None:
+            reward_gap, adv_gap = advantages.prop42_gaps(rewards, adv_tot, adv_local, traj.terminated,
+                                                         traj.truncated, cfg.gamma, cfg.gae_lambda)
+            checks = {"adv/prop42_gap": jnp.mean(jnp.abs(adv_gap)),
+                      "rm/decomp_gap": jnp.mean(jnp.abs(reward_gap))}
+        return Advantages(raw_value, value, adv_tot, adv_local, returns, checks)
+
+    def agent_advantages(self, adv: Advantages) -> jax.Array:
+        """`[T, E, N]`: the stream each actor's PPO loss reads (before ADV_NORM): A^loc_i with a
+        local-advantage variant (IMAP-LA), A_tot for every actor otherwise."""
+        if self.variant.advantage == "local":
+            return adv.adv_local
+        return jnp.broadcast_to(adv.adv_tot[..., None], adv.adv_tot.shape + (self.env.num_agents,))
 
     def learn(self, state: TrainState, traj: Transition, pairs, p_a_better, valid):
-        """`-> (state, metrics)`; labels from any judge (in jit or host)."""
+        """`-> (state, metrics)`; labels from any judge (in jit or host). A non-finite update is
+        not applied (the input state comes back) and reports `finite = 0`."""
+        new_state, metrics = self._learn(state, traj, pairs, p_a_better, valid)
+        return keep_if_finite(state, new_state, metrics, self.config.loss_limit)
+
+    def _learn(self, state: TrainState, traj: Transition, pairs, p_a_better, valid):
         cfg = self.config
         valid = jnp.logical_and(valid, pairs.usable)
         pref_key, pref_metrics = None, {}
@@ -180,21 +248,13 @@ class Trainer:
         rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid, traj, pref_key)
         rewards = self.source.rewards(rm_state, traj)
 
-        raw_value, value = self._values(state.params.critic, state.value_norm, traj.global_state)
-        _, next_value = self._values(state.params.critic, state.value_norm, traj.next_global_state)
-        adv_tot, adv_local, returns = advantages.dual_advantages(
-            rewards, value, next_value, traj.terminated, traj.truncated, cfg.gamma, cfg.gae_lambda,
-            cfg.local_delta)
-        num_agents = self.env.num_agents
-        if self.variant.advantage == "local":
-            adv_agents = adv_local
-        else:
-            adv_agents = jnp.broadcast_to(adv_tot[..., None], adv_tot.shape + (num_agents,))
-        adv_agents = ppo.apply_advantage_norm(adv_agents, cfg.adv_norm)
+        adv = self.advantages(state.params.critic, state.value_norm, traj, rewards)
+        raw_value, returns = adv.raw_value, adv.returns
+        adv_agents = ppo.apply_advantage_norm(self.agent_advantages(adv), cfg.adv_norm)
         vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
         target = ppo.normalize(vn, returns)
         if not cfg.value_norm:
-            raw_value = value
+            raw_value = adv.value
 
         batch = ppo.PPOBatch(
             obs=traj.obs, avail=traj.avail, action=traj.action, log_prob=traj.log_prob,
@@ -213,12 +273,7 @@ class Trainer:
         if rewards.weights is not None:
             metrics["rm/w_mean"] = jnp.mean(rewards.weights)
             metrics["rm/w_min"] = jnp.min(rewards.weights)
-            # c_t comes from the mixer bias alone, so both gaps are zero only when
-            # R = sum_i w_i r_i + c_t holds (Prop. 4.2; nonzero e.g. with MIXER=hyper)
-            reward_gap, adv_gap = advantages.prop42_gaps(rewards, adv_tot, adv_local, traj.terminated,
-                                                         traj.truncated, cfg.gamma, cfg.gae_lambda)
-            metrics["adv/prop42_gap"] = jnp.mean(jnp.abs(adv_gap))
-            metrics["rm/decomp_gap"] = jnp.mean(jnp.abs(reward_gap))
+            metrics.update(adv.checks)
         new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
                                state.rollout, key, state.iteration + 1, state.pref)
         return new_state, metrics
@@ -243,6 +298,7 @@ class Trainer:
 
     # -- whole iterations ------------------------------------------------------------------------
     def iteration(self, state: TrainState):
+        """One guarded iteration, labels in jit: `-> (state, metrics)`."""
         state, traj, pairs = self.collect(state)
         p, valid = self.label(state, pairs)
         return self.learn(state, traj, pairs, p, valid)
@@ -259,71 +315,3 @@ class Trainer:
 def make_train(config: Config):
     """`train(key) -> (TrainState, metrics)`, pure; `jax.jit(jax.vmap(make_train(c)))(keys)`."""
     return Trainer(config).train
-
-
-# -- host side: chunks, progress, logs -------------------------------------------------------------
-
-def _host_labels(trainer: Trainer, state: TrainState, pairs):
-    """Run the host judge on every pair of every seed (numpy in, numpy out)."""
-    index = state.rollout.index
-    feats_a, feats_b, ret_a, ret_b = jax.device_get(jax.vmap(preferences.pair_inputs)(index, pairs))
-    shape = ret_a.shape
-    flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
-    inputs = [flat(x) for x in (feats_a, feats_b, ret_a, ret_b)]
-    if trainer.uses_pref_buffer:   # with P, only usable pairs go to the judge (each labelled once)
-        keep = np.asarray(jax.device_get(pairs.usable)).reshape(-1)
-        p, valid = np.full(keep.shape, 0.5, np.float32), np.zeros(keep.shape, bool)
-        if keep.any():
-            p_kept, valid_kept = _judge_call(trainer, [x[keep] for x in inputs])
-            p[keep], valid[keep] = np.asarray(p_kept, np.float32), np.asarray(valid_kept, bool)
-    else:
-        p, valid = _judge_call(trainer, inputs)
-    return (jnp.asarray(np.asarray(p, np.float32).reshape(shape)),
-            jnp.asarray(np.asarray(valid, bool).reshape(shape)))
-
-
-def _judge_call(trainer: Trainer, inputs):
-    """The host judge (numpy) or an in-jit judge vmapped, on flat `(feats_a, feats_b, ret_a, ret_b)`."""
-    if trainer.judge.host:
-        return trainer.judge.fn(*inputs)
-    return jax.vmap(trainer.judge.fn)(*inputs)
-
-
-def host_judge_metrics(judge, num_seeds: int) -> Dict[str, jax.Array]:
-    """The host judge's counters of its last call (e.g. `judge/fallbacks`), as `[num_seeds]`
-    arrays beside the iteration's metrics; empty for judges that keep none (`log_metrics`)."""
-    log = getattr(judge.fn, "log_metrics", None)
-    if log is None:
-        return {}
-    return {name: jnp.full((num_seeds,), value, jnp.float32) for name, value in log().items()}
-
-
-class Runner:
-    """Compiled, vmapped-over-seeds pieces for the host loop."""
-
-    def __init__(self, config: Config):
-        self.config = config
-        self.trainer = Trainer(config)
-        t = self.trainer
-        self.init = jax.jit(jax.vmap(t.init))
-        self._chunks = {}
-        self.collect = jax.jit(jax.vmap(t.collect), donate_argnums=0)
-        self.learn = jax.jit(jax.vmap(t.learn), donate_argnums=0)
-
-    def keys(self):
-        return jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.seeds)
-
-    def run_iterations(self, state, n: int):
-        """Advance every seed by `n` iterations. `-> (state, metrics dict of [seeds, n])`."""
-        t = self.trainer
-        if not t.host_judge:
-            if n not in self._chunks:
-                self._chunks[n] = jax.jit(jax.vmap(lambda s: t.chunk(s, n)), donate_argnums=0)
-            return self._chunks[n](state)
-        history = []
-        for _ in range(n):
-            state, traj, pairs = self.collect(state)
-            p, valid = _host_labels(t, state, pairs)
-            state, metrics = self.learn(state, traj, pairs, p, valid)
-            history.append(dict(metrics, **host_judge_metrics(t.judge, self.config.seeds)))
-        return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)

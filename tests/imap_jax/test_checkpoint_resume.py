@@ -55,7 +55,7 @@ def runs(tmp_path_factory):
     cfg = parse_overrides(["ENV=toy_continuous", "ALGO=imap", f"TOTAL_STEPS={ITERS * STEPS_PER_ITER}",
                            f"OUT_DIR={root}"] + TINY + ALG1)
     straight, killed = root / "straight", root / "killed"
-    runner = host.GuardedRunner(cfg)               # one set of compiled chunks for all three runs
+    runner = host.Runner(cfg)                     # one set of compiled chunks for all three runs
     host.run(cfg, straight, progress=False, runner=runner)
     with pytest.raises(Killed):
         host.run(cfg, killed, progress=False, on_chunk=_kill_after(KILL_AT), runner=runner)
@@ -122,9 +122,10 @@ def test_cli_resume_of_a_finished_run_keeps_its_lines(runs, capsys):
 
 
 def test_nan_update_is_rejected_in_jit_and_stops_with_the_last_good_checkpoint(tmp_path, monkeypatch):
-    """From iteration 3 on the update's parameters and actor loss are poisoned with NaN."""
+    """From iteration 3 on the update's parameters and actor loss are poisoned with NaN (in the
+    unguarded body `Trainer._learn`, so the guard of `Trainer.learn` sees the poison)."""
     poison_from = 2   # state.iteration before the update, so the bad update is iteration 3
-    original = Trainer.learn
+    original = Trainer._learn
 
     def poisoned_learn(self, state, *args):
         new_state, metrics = original(self, state, *args)
@@ -134,7 +135,7 @@ def test_nan_update_is_rejected_in_jit_and_stops_with_the_last_good_checkpoint(t
         metrics = dict(metrics, **{"ppo/actor_loss": nan_if_bad(metrics["ppo/actor_loss"])})
         return new_state._replace(params=params), metrics
 
-    monkeypatch.setattr(Trainer, "learn", poisoned_learn)
+    monkeypatch.setattr(Trainer, "_learn", poisoned_learn)
     cfg = parse_overrides(["ENV=toy_discrete", "ALGO=sparse_mappo", f"TOTAL_STEPS={ITERS * STEPS_PER_ITER}",
                            ] + TINY[:-3] + ["CHUNK_ITERS=1", "CKPT_EVERY=1", "SEEDS=1"])
     with pytest.raises(host.NonFiniteLoss, match=r"iteration 3 .*ppo/actor_loss=nan") as err:

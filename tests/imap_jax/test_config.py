@@ -63,18 +63,40 @@ def test_config_json_names_the_physics_used_and_resume_keeps_it(tmp_path):
     import json
 
     import envs
-    from imap_jax import host
+    from imap_jax import checkpoint
     cfg = parse_overrides(["ENV=swimmer"])
     env = envs.make(cfg.env, **cfg.env_kwargs)
-    record = host.run_record(cfg, env)
+    record = checkpoint.run_record(cfg, env)
     assert record["env_physics"] == env.physics != "auto"
-    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(record))
-    resumed = host.config_of(tmp_path)
+    (tmp_path / checkpoint.CONFIG_FILE).write_text(json.dumps(record))
+    resumed = checkpoint.config_of(tmp_path)
     assert cfg.env_kwargs == {} and resumed.env_kwargs == {"physics": env.physics}
     # an explicit choice is kept as given
     explicit = parse_overrides(["ENV=swimmer", "ENV_PHYSICS=fast"])
-    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(host.run_record(explicit, env)))
-    assert host.config_of(tmp_path).env_kwargs == {"physics": "fast"}
+    (tmp_path / checkpoint.CONFIG_FILE).write_text(json.dumps(checkpoint.run_record(explicit, env)))
+    assert checkpoint.config_of(tmp_path).env_kwargs == {"physics": "fast"}
+
+
+def test_from_dict_reads_back_to_dict_through_json():
+    import json
+
+    cfg = parse_overrides(["ENV=toy_discrete", "ALGO=imap_ga", "LR=1e-3", "MINIBATCH_SIZE=none",
+                           "ENV_EPISODE_LENGTH=8", "PREF_GAMMA=1"])
+    saved = json.loads(json.dumps(cfg.to_dict()))        # what config.json holds: lists, no tuples
+    assert Config.from_dict(saved) == cfg
+    assert Config.from_dict({**saved, "env_physics": "native", "batch_size": 1}) == cfg   # ignored
+    with pytest.raises(ConfigError, match="LR=-1.0 must be positive"):
+        Config.from_dict({**saved, "lr": -1.0})        # validated again
+
+
+def test_one_key_value_parser_for_every_command():
+    from imap_jax.config import key_value, split_keys
+    assert key_value(" Lr = 3e-4 ") == ("lr", "3e-4")
+    assert key_value("VIDEO=a=b.gif") == ("video", "a=b.gif")
+    own, rest = split_keys(["RESUME=runs/x", "LR=1", "resume=runs/y"], ("resume",))
+    assert own == {"resume": "runs/y"} and rest == ["LR=1"]
+    with pytest.raises(ConfigError, match="is not KEY=value"):
+        split_keys(["LR"], ("lr",))
 
 
 def test_adv_norm_keeps_the_old_boolean_spellings():

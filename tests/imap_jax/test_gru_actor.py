@@ -172,11 +172,36 @@ def test_gru_training_iterations_on_toy_discrete(toy_trained):
     assert int(state.iteration) == 3
 
 
+def _greedy_returns(trainer, actor, keys, reset_every_step):
+    """Reference greedy episodes stepped here: the carry kept from step to step (reset at the
+    first step only), or reset at every step. `-> [episodes]` returns."""
+    env = trainer.env
+    act = jax.vmap(lambda c, o, a, f: evaluate.deterministic_action(trainer.policy, actor, c, o, a, f))
+    s = jax.vmap(env.reset)(keys)
+    carry, ret, finished = trainer.policy.initial_carry(len(keys)), np.zeros(len(keys)), np.zeros(len(keys), bool)
+    for t in range(env.episode_length):
+        first = jnp.full(len(keys), reset_every_step or t == 0)
+        carry, action = act(carry, s.obs, s.avail_actions, first)
+        s = jax.vmap(env.step)(s, action)
+        ended = np.asarray(s.done) & ~finished
+        ret, finished = np.where(ended, np.asarray(s.metrics["episode_return"]), ret), finished | ended
+    assert finished.all()
+    return ret
+
+
 def test_gru_greedy_evaluation_carries_the_hidden_state(toy_trained):
+    """The evaluator's returns equal greedy episodes that carry the GRU state, and differ from
+    ones that reset it at every step (so an evaluator that reset it would fail here)."""
     trainer, _, state, _ = toy_trained
+    episodes = 8
     actor = jax.tree_util.tree_map(lambda x: x[None], state.params.actor)   # one seed
-    scores = evaluate.evaluate_params(trainer, actor, episodes=3)
-    assert scores["return"].shape == (1, 3) and np.all(np.isfinite(scores["return"]))
+    scores = evaluate.evaluate_params(trainer, actor, episodes=episodes)
+    assert scores["return"].shape == (1, episodes)
+    keys = jax.random.split(jax.random.split(jax.random.PRNGKey(0), 1)[0], episodes)  # evaluate_params' keys
+    carried = _greedy_returns(trainer, state.params.actor, keys, reset_every_step=False)
+    reset = _greedy_returns(trainer, state.params.actor, keys, reset_every_step=True)
+    np.testing.assert_allclose(scores["return"][0], carried, rtol=1e-6)
+    assert not np.allclose(carried, reset)
 
 
 def test_gru_loaded_policy_carries_the_hidden_state_like_the_trained_actor(toy_trained, tmp_path):

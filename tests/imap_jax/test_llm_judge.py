@@ -182,7 +182,7 @@ def test_refused_connection_falls_back_fast_and_marks_the_server_down():
 def test_fallbacks_reach_the_training_log():
     """The host loop logs the judge's counters of each call beside the iteration's metrics."""
     from imap_jax.preferences import Judge
-    from imap_jax.train import host_judge_metrics
+    from imap_jax.host import host_judge_metrics
 
     judge = make_judge(f"http://127.0.0.1:{free_port()}")
     judge(*batch((GOOD, BAD), (BAD, GOOD)))

@@ -10,7 +10,8 @@ import pytest
 from imap_jax import preferences
 from imap_jax.config import ConfigError, parse_overrides
 from imap_jax.rollout import EpisodeBatch, make_rollout, usable_episodes
-from imap_jax.train import Runner, Trainer
+from imap_jax.host import Runner
+from imap_jax.train import Trainer
 
 EP_LEN, ROLL = 16, 4          # lock step: new episodes in one iteration out of four
 BASE = ["ENV=toy_continuous", "ALGO=imap", "NUM_ENVS=4", f"ROLLOUT_LEN={ROLL}", "MINIBATCH_SIZE=16",

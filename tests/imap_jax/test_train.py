@@ -1,15 +1,17 @@
-"""A few jitted training iterations on the toy tasks and on halfcheetah_2x3; variant wiring;
-the host-judge path equals the fused one; imap_ga == imap with one agent of weight 1; the CLI."""
+"""A few jitted training iterations on the toy tasks and on halfcheetah_2x3; variant wiring and
+the advantage streams; the host-judge loop equals the fused one and the NaN guard rejects an update
+inside the compiled iteration on it; imap_ga == imap with one agent of weight 1; the CLI."""
 import json
+from typing import Any, Callable, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imap_jax import cli, networks, preferences
+from imap_jax import algorithms, cli, host, networks, parallel, preferences
 from imap_jax.config import parse_overrides
-from imap_jax.train import Trainer, make_train
+from imap_jax.train import FINITE_KEY, Trainer, make_train
 
 TINY = ["NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32", "EPOCHS=2", "HIDDEN=16", "RM_HIDDEN=16",
         "RM_STEPS=2", "RM_PAIRS=4", "ENV_EPISODE_LENGTH=8", "CHUNK_ITERS=2"]
@@ -82,11 +84,110 @@ def test_imap_ga_equals_imap_with_one_agent_of_weight_one(continuous):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
-def test_variants_choose_the_env_reward_and_streams():
+TWO_AGENTS = ["ENV=toy_continuous", "ALGO=imap", "SEEDS=2", f"TOTAL_STEPS={ITERS * 64}"] + TINY
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(jax.device_get(tree))]
+
+
+class Paths(NamedTuple):
+    cfg: Any
+    fused: host.Runner
+    split: host.Runner
+    state0: Any          # the initial TrainState of both seeds (numpy)
+    fresh: Callable      # state0 on the device as `host.run` makes it (a new one each call: the runners donate)
+    out: Dict[str, Any]  # "fused" / "split": (TrainState, metrics [seeds, ITERS]) after ITERS iterations
+
+
+@pytest.fixture(scope="module")
+def paths():
+    """IMAP on the two-agent toy, 2 seeds x ITERS iterations from the same initial state: fused
+    (one compiled chunk, the rule judge in jit) and through the host-judge loop (SPLIT_UPDATE=true:
+    jitted collect -> the rule judge run on the host -> jitted learn). The states are placed as
+    `host.run` places them, so `host.run(..., runner=split)` reuses the compiled pieces."""
+    cfg = parse_overrides(TWO_AGENTS)
+    fused, split = host.Runner(cfg), host.Runner(cfg.replace(split_update=True))
+    assert not fused.trainer.host_judge and split.trainer.host_judge
+    sharding = parallel.seed_sharding(host.default_mesh(cfg.seeds))
+    split.init = fused.init   # the same init (SPLIT_UPDATE changes no state), compiled once
+    fresh = lambda: fused.init(jax.device_put(fused.keys(), sharding))  # noqa: E731  (as host.run does)
+    state0 = jax.device_get(fresh())
+    out = {name: jax.device_get(runner.run_iterations(fresh(), ITERS))
+           for name, runner in (("fused", fused), ("split", split))}
+    return Paths(cfg, fused, split, state0, fresh, out)
+
+
+def test_host_judge_loop_equals_the_fused_iterations(paths):
+    """Same keys, same labels (the rule judge on the host gives the in-jit labels): bitwise the
+    same TrainState of both seeds after ITERS iterations, and the same metrics (bitwise but for
+    the rollout's reward and return means, which XLA sums in another order when it fuses them
+    into the rollout of the one-chunk program)."""
+    (fused_state, fused_metrics), (split_state, split_metrics) = paths.out["fused"], paths.out["split"]
+    assert (fused_state.iteration == ITERS).all() and _changed(paths.state0.params.actor, fused_state.params.actor)
+    assert _changed(paths.state0.rm_state.params.q, fused_state.rm_state.params.q)
+    assert jax.tree_util.tree_structure(fused_state) == jax.tree_util.tree_structure(split_state)
+    for x, y in zip(_leaves(fused_state), _leaves(split_state)):
+        np.testing.assert_array_equal(x, y)
+    assert set(fused_metrics) == set(split_metrics)
+    assert (fused_metrics["rm/valid_pairs"] > 0).all() and (fused_metrics[FINITE_KEY] == 1).all()
+    for name in fused_metrics:
+        if name in ("train/episode_return", "train/reward_mean", "train/reward_std"):
+            np.testing.assert_allclose(fused_metrics[name], split_metrics[name], rtol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(fused_metrics[name], split_metrics[name], err_msg=name)
+
+
+def test_guard_rejects_a_bad_update_inside_the_compiled_iteration(paths, tmp_path, monkeypatch):
+    """A host judge that answers NaN: the jitted `learn` of the host-judge loop returns the state
+    it was given, bitwise, with `finite` 0 for both seeds, and the host loop stops with
+    NonFiniteLoss naming the iteration and the loss, before any checkpoint."""
+    split = paths.split
+    collected, traj, pairs = split.collect(paths.fresh())
+    # typed as `_host_labels` types them (a weakly typed NaN would compile `learn` again)
+    nan, ok = jnp.full(pairs.a.shape, jnp.nan, jnp.float32), jnp.ones(pairs.a.shape, bool)
+    before = _leaves(collected)                     # `learn` donates its input state
+    state, metrics = jax.device_get(split.learn(collected, traj, pairs, nan, ok))
+    assert (metrics[FINITE_KEY] == 0).all() and np.isnan(metrics["rm/pref_loss"]).all()
+    for x, y in zip(before, _leaves(state)):       # nothing learned, the iteration not counted
+        np.testing.assert_array_equal(x, y)
+    monkeypatch.setattr(host, "_host_labels", lambda trainer, state, pairs: (nan, ok))
+    with pytest.raises(host.NonFiniteLoss, match=r"iteration 1 \(seeds \[0, 1\]\): .*rm/pref_loss=nan.*"
+                                                 r"none written yet"):
+        host.run(split.config, tmp_path, progress=False, runner=split)
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["finite"] for r in rows] == [0.0] and not (tmp_path / "checkpoints" / "1").exists()
+
+
+def test_variants_choose_the_env_reward_and_streams(paths):
+    """Every source is a RewardSource; dense/sparse MAPPO read the env's two rewards; IMAP's local
+    streams A^loc_i [T, E, N] differ per agent and from A_tot [T, E], are tied to it by Prop 4.2,
+    and IMAP-LA gives actor i its own stream where IMAP-GA gives every actor A_tot."""
     dense = Trainer(parse_overrides(["ENV=toy_continuous", "ALGO=dense_mappo"] + TINY))
     sparse = Trainer(parse_overrides(["ENV=toy_continuous", "ALGO=sparse_mappo"] + TINY))
     assert dense.env.reward_mode == "dense" and sparse.env.reward_mode == "sparse"
     assert dense.judge is None and not sparse.source.uses_preferences
+    assert all(isinstance(t.source, algorithms.RewardSource) for t in (dense, sparse, paths.split.trainer))
+
+    imap, ga = paths.split.trainer, Trainer(paths.cfg.replace(algo="imap_ga"))
+    seed0 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x)[0], jax.device_get(tree))  # noqa: E731
+    _, traj, _ = seed0(paths.split.collect(paths.fresh()))
+    state = seed0(paths.state0)
+    rm_state = seed0(paths.out["fused"][0].rm_state)   # after ITERS reward-model updates: r_i not ~0
+
+    def streams(t):
+        adv = t.advantages(state.params.critic, state.value_norm, traj, t.source.rewards(rm_state, traj))
+        return adv, t.agent_advantages(adv)
+
+    (adv, local), (_, glob) = jax.device_get(jax.jit(lambda: (streams(imap), streams(ga)))())
+    steps, num_envs, agents = paths.cfg.rollout_len, paths.cfg.num_envs, imap.env.num_agents
+    assert adv.adv_tot.shape == adv.value.shape == adv.returns.shape == (steps, num_envs)
+    assert adv.adv_local.shape == (steps, num_envs, agents) == local.shape == glob.shape
+    np.testing.assert_array_equal(local, adv.adv_local)                                   # IMAP-LA
+    np.testing.assert_array_equal(glob, np.broadcast_to(adv.adv_tot[..., None], glob.shape))  # IMAP-GA
+    assert np.abs(adv.adv_local[..., 0] - adv.adv_local[..., 1]).mean() > 1e-4            # per agent
+    assert np.abs(adv.adv_local[..., 0] - adv.adv_tot).mean() > 1e-4
+    assert adv.checks["adv/prop42_gap"] < 1e-3 and adv.checks["rm/decomp_gap"] < 1e-3
 
 
 def test_halfcheetah_vmapped_seeds(tmp_path):
