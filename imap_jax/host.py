@@ -134,7 +134,7 @@ class Runner:
         return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
 
 
-# -- run directories -----------------------------------------------------------------------------
+# -- metrics lines, the bad-update message, TensorBoard, chunks -----------------------------------
 
 def _read_rows(path: Path, upto: int) -> List[Dict[str, Any]]:
     """metrics.jsonl rows with iteration <= upto (a torn last line is dropped)."""

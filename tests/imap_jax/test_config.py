@@ -104,3 +104,19 @@ def test_adv_norm_keeps_the_old_boolean_spellings():
     assert parse_overrides(["ADV_NORM=false"]).adv_norm == "none"
     assert Config(adv_norm=True).adv_norm == "joint"                   # old config.json files
     assert parse_overrides(["ADV_NORM=per_agent"]).adv_norm == "per_agent"
+
+
+def test_the_cli_parses_the_config_once(monkeypatch, capsys):
+    from imap_jax import cli, config, host
+    calls, runs = [], []
+
+    def counting(args, base=None):
+        calls.append(list(args))
+        return config.parse_overrides(args, base)
+
+    monkeypatch.setattr(cli, "parse_overrides", counting)
+    monkeypatch.setattr(host, "run", lambda cfg, run_dir, resume: runs.append(cfg) or {"iterations": 0})
+    assert cli.main(["train", "ENV=toy_discrete", "LR=1e-3"]) == 0
+    assert len(calls) == 1 and runs[0].lr == 1e-3
+    assert cli.main(["train", "LR=abc"]) == 2 and len(runs) == 1
+    assert "config error: LR=abc is not a number" in capsys.readouterr().err
