@@ -40,7 +40,7 @@ def continuous():
         p, valid = jax.vmap(jax.vmap(trainer.judge.fn))(feats_a, feats_b, ret_a, ret_b)  # numpy in
         state, metrics = learn(state, traj, pairs, np.asarray(p), np.asarray(valid))
         history.append(jax.device_get(metrics))
-    return trainer, collect, first, state0, state, history
+    return trainer, learn, first, state0, state, history
 
 
 def test_imap_iterations_on_toy_continuous(continuous):
@@ -70,14 +70,15 @@ def test_host_labels_equal_in_jit_labels(continuous):
 
 def test_imap_ga_equals_imap_with_one_agent_of_weight_one(continuous):
     """One agent, w_1 = 1, bias 0, reward model untouched (no valid pairs): A_loc = A_tot."""
-    trainer, _, (state, traj, pairs), _, _, _ = continuous
+    trainer, learn, (state, traj, pairs), _, _, _ = continuous
     w = networks.LinearMixer(1, trainer.config.mixer_eps).apply(state.rm_state.params.mixer, None)[0]
     np.testing.assert_allclose(w, [1.0], rtol=1e-6)
-    no_labels = (jnp.full(pairs.a.shape, 0.5), jnp.zeros(pairs.a.shape, bool))
+    # typed as the fixture's labels, so that its compiled `learn` serves IMAP here
+    no_labels = (np.full(pairs.a.shape, 0.5, np.float32), np.zeros(pairs.a.shape, bool))
     outs = []
     for algo in ("imap", "imap_ga"):
-        t = trainer if algo == "imap" else Trainer(parse_overrides(ONE_AGENT + [f"ALGO={algo}"]))
-        new, _ = jax.jit(t.learn)(state, traj, pairs, *no_labels)
+        ga_learn = None if algo == "imap" else jax.jit(Trainer(parse_overrides(ONE_AGENT + [f"ALGO={algo}"])).learn)
+        new, _ = (ga_learn or learn)(state, traj, pairs, *no_labels)
         assert not _changed(state.rm_state.params, new.rm_state.params)
         outs.append(new.params)
     for x, y in zip(jax.tree_util.tree_leaves(outs[0]), jax.tree_util.tree_leaves(outs[1])):
