@@ -63,18 +63,40 @@ def test_config_json_names_the_physics_used_and_resume_keeps_it(tmp_path):
     import json
 
     import envs
-    from imap_jax import host
+    from imap_jax import checkpoint
     cfg = parse_overrides(["ENV=swimmer"])
     env = envs.make(cfg.env, **cfg.env_kwargs)
-    record = host.run_record(cfg, env)
+    record = checkpoint.run_record(cfg, env)
     assert record["env_physics"] == env.physics != "auto"
-    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(record))
-    resumed = host.config_of(tmp_path)
+    (tmp_path / checkpoint.CONFIG_FILE).write_text(json.dumps(record))
+    resumed = checkpoint.config_of(tmp_path)
     assert cfg.env_kwargs == {} and resumed.env_kwargs == {"physics": env.physics}
     # an explicit choice is kept as given
     explicit = parse_overrides(["ENV=swimmer", "ENV_PHYSICS=fast"])
-    (tmp_path / host.CONFIG_FILE).write_text(json.dumps(host.run_record(explicit, env)))
-    assert host.config_of(tmp_path).env_kwargs == {"physics": "fast"}
+    (tmp_path / checkpoint.CONFIG_FILE).write_text(json.dumps(checkpoint.run_record(explicit, env)))
+    assert checkpoint.config_of(tmp_path).env_kwargs == {"physics": "fast"}
+
+
+def test_from_dict_reads_back_to_dict_through_json():
+    import json
+
+    cfg = parse_overrides(["ENV=toy_discrete", "ALGO=imap_ga", "LR=1e-3", "MINIBATCH_SIZE=none",
+                           "ENV_EPISODE_LENGTH=8", "PREF_GAMMA=1"])
+    saved = json.loads(json.dumps(cfg.to_dict()))        # what config.json holds: lists, no tuples
+    assert Config.from_dict(saved) == cfg
+    assert Config.from_dict({**saved, "env_physics": "native", "batch_size": 1}) == cfg   # ignored
+    with pytest.raises(ConfigError, match="LR=-1.0 must be positive"):
+        Config.from_dict({**saved, "lr": -1.0})        # validated again
+
+
+def test_one_key_value_parser_for_every_command():
+    from imap_jax.config import key_value, split_keys
+    assert key_value(" Lr = 3e-4 ") == ("lr", "3e-4")
+    assert key_value("VIDEO=a=b.gif") == ("video", "a=b.gif")
+    own, rest = split_keys(["RESUME=runs/x", "LR=1", "resume=runs/y"], ("resume",))
+    assert own == {"resume": "runs/y"} and rest == ["LR=1"]
+    with pytest.raises(ConfigError, match="is not KEY=value"):
+        split_keys(["LR"], ("lr",))
 
 
 def test_adv_norm_keeps_the_old_boolean_spellings():
@@ -131,3 +153,19 @@ def test_an_invalid_llm_environment_variable_names_itself(monkeypatch):
     with pytest.raises(ConfigError, match="the environment variable LLM_CONCURRENCY=many is not a number"):
         parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm"])
     assert parse_overrides(["ENV=terran_5_vs_5", "JUDGE=llm", "LLM_CONCURRENCY=2"]).llm_concurrency == 2
+
+
+def test_the_cli_parses_the_config_once(monkeypatch, capsys):
+    from imap_jax import cli, config, host
+    calls, runs = [], []
+
+    def counting(args, base=None):
+        calls.append(list(args))
+        return config.parse_overrides(args, base)
+
+    monkeypatch.setattr(cli, "parse_overrides", counting)
+    monkeypatch.setattr(host, "run", lambda cfg, run_dir, resume: runs.append(cfg) or {"iterations": 0})
+    assert cli.main(["train", "ENV=toy_discrete", "LR=1e-3"]) == 0
+    assert len(calls) == 1 and runs[0].lr == 1e-3
+    assert cli.main(["train", "LR=abc"]) == 2 and len(runs) == 1
+    assert "config error: LR=abc is not a number" in capsys.readouterr().err
