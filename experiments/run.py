@@ -25,8 +25,8 @@ paper's setting at a CPU's budget (Appendix C sizes, epochs and episode lengths,
 minutes per entry on a laptop CPU (2 seeds, small batches: a smoke-scale result, not the
 paper's). Options: `ENVS=a,b` and `ALGOS=label,label` subsets; `SEEDS`, `EVAL_EPISODES`,
 `OUT`; any other `KEY=value` is a Config override applied on top of the budget.
-`JUDGE=llm` entries need `LLM_URL` (an OpenAI-compatible server, docs/judges.md) and are skipped
-with a message when it is unset.
+`JUDGE=llm` entries need `LLM_URL` (an OpenAI-compatible server, docs/judges.md), given as a key
+(`LLM_URL=http://...`) or in the environment, and are skipped with a message when neither is set.
 """
 from __future__ import annotations
 
@@ -299,7 +299,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if algo not in VARIANTS:
                 print(f"[{experiment.name}] {task} {label}: ALGO={algo} is not registered, skipped")
                 continue
-            if "JUDGE=llm" in entry and not os.environ.get(LLM_URL_VAR):
+            llm_url_given = any(o.startswith(LLM_URL_VAR + "=") for o in overrides)
+            if "JUDGE=llm" in entry and not (llm_url_given or os.environ.get(LLM_URL_VAR)):
                 print(f"[{experiment.name}] {task} {label}: skipped, JUDGE=llm needs {LLM_URL_VAR} "
                       f"(an OpenAI-compatible server, see docs/judges.md)")
                 continue

@@ -33,13 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from imap_jax.config import Config, ConfigError, key_value, parse_overrides
+from imap_jax.train import FINITE_KEY
 
 # Float keys read only inside the compiled math (no shapes, no Python branches); each is
 # checked by tracing every variant with all of them traced (tests/imap_jax/test_sweep.py).
 SWEEPABLE = ("lr", "ent_coef", "clip_eps", "value_coef", "value_clip", "max_grad_norm", "gamma",
              "gae_lambda", "rm_lr", "beta", "chi2_coef", "ev_clip")
 RETURN_KEY = "train/episode_return"
-FINITE_KEY = "finite"
 
 
 def split_grid(overrides: Sequence[str]) -> Tuple[Dict[str, List[str]], List[str]]:
