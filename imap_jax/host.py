@@ -44,9 +44,7 @@ from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this m
     save_actor, write_json_atomic,
 )
 from imap_jax.config import Config
-from imap_jax.train import FINITE_KEY, LOSS_MARK, Trainer, TrainState
-
-RETURN_KEY = "train/episode_return"
+from imap_jax.train import FINITE_KEY, LOSS_MARK, RETURN_KEY, Trainer, TrainState
 
 
 def _to_json(value):

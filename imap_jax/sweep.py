@@ -33,13 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from imap_jax.config import Config, ConfigError, key_value, parse_overrides
-from imap_jax.train import FINITE_KEY
+from imap_jax.train import FINITE_KEY, RETURN_KEY, Trainer
 
 # Float keys read only inside the compiled math (no shapes, no Python branches); each is
 # checked by tracing every variant with all of them traced (tests/imap_jax/test_sweep.py).
 SWEEPABLE = ("lr", "ent_coef", "clip_eps", "value_coef", "value_clip", "max_grad_norm", "gamma",
              "gae_lambda", "rm_lr", "beta", "chi2_coef", "ev_clip")
-RETURN_KEY = "train/episode_return"
 
 
 def split_grid(overrides: Sequence[str]) -> Tuple[Dict[str, List[str]], List[str]]:
@@ -86,8 +85,6 @@ class SweepRunner:
     """Compiled, vmapped-over-(point, seed) training for a grid of `SWEEPABLE` values."""
 
     def __init__(self, config: Config, points: List[Dict[str, float]]):
-        from imap_jax.train import Trainer
-
         self.config, self.points = config, points
         probe = Trainer(config)
         if probe.host_judge:

@@ -35,6 +35,7 @@ from imap_jax.rollout import (
 TAPE_EPISODES = 2  # default tape length in episode lengths
 FINITE_KEY = "finite"   # metric: 1.0 the iteration's update was applied, 0.0 the guard rejected it
 LOSS_MARK = "loss"      # metrics whose name contains this are the guarded losses
+RETURN_KEY = "train/episode_return"   # metric: mean return of the episodes that ended this iteration
 
 
 class TrainState(NamedTuple):
@@ -292,7 +293,7 @@ class Trainer:
         mean_ret = jnp.sum(done * traj.episode_return) / jnp.maximum(count, 1.0)
         mean_len = jnp.sum(done * traj.episode_length) / jnp.maximum(count, 1.0)
         return {
-            "train/episode_return": jnp.where(count > 0, mean_ret, jnp.nan),
+            RETURN_KEY: jnp.where(count > 0, mean_ret, jnp.nan),
             "train/episode_length": jnp.where(count > 0, mean_len, jnp.nan),
             "train/episodes": count,
         }
