@@ -58,6 +58,7 @@ BASELINES: Tuple[Entry, ...] = (
 )
 IMAP = ("imap", ("ALGO=imap", "JUDGE=rule"))
 IMAP_LLM = ("imap_llm", ("ALGO=imap", "JUDGE=llm"))
+IMAP_FEATURES = ("imap_features", ("ALGO=imap", "JUDGE=features"))
 IMAP_GA = ("imap_ga", ("ALGO=imap_ga", "JUDGE=rule"))
 
 
@@ -72,13 +73,12 @@ class Experiment:
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP, IMAP_GA),
                "Table 'Performance on MAMuJoCo tasks' (total episode reward)"),
-    Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_LLM),
+    Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_FEATURES, IMAP_LLM),
                "Table 'Performance comparison on SMACv2 scenarios' (win rate %)"),
     Experiment("ablation", MAMUJOCO_TASKS + COMBAT_SCENARIOS, (IMAP_GA, IMAP),
                "Ablation 1: IMAP-GA (one global advantage) vs IMAP-LA (dual streams)"),
     Experiment("judges", FIVE_VS_FIVE,
-               (("imap_rule", ("ALGO=imap", "JUDGE=rule")), ("imap_features", ("ALGO=imap", "JUDGE=features")),
-                IMAP_LLM),
+               (("imap_rule", ("ALGO=imap", "JUDGE=rule")), IMAP_FEATURES, IMAP_LLM),
                "Preference judges on the 5v5 scenarios: rule vs features vs llm (win rate %)"),
 )}
 

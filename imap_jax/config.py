@@ -8,7 +8,8 @@ Fields left at `None` take the paper's defaults for the env family (Appendix C, 
 "Key hyperparameters"): MaMuJoCo lr 3e-4, minibatch 512, MLP 2x256; the combat grid lr 5e-4,
 minibatch 256, hidden 128. `ACTOR=gru` swaps the actors for the paper's recurrent ones
 (Dense(HIDDEN) -> GRU(GRU_HIDDEN=128) -> Dense(HIDDEN) -> output); its PPO minibatches are
-groups of whole environments (`NUM_ENVS / num_minibatches` envs x ROLLOUT_LEN steps). Every
+groups of whole environments (`NUM_ENVS / num_minibatches` envs x ROLLOUT_LEN steps), or with
+`RNN_CHUNK=L` groups of L-step chunks replayed from the rollout's stored hidden states. Every
 check runs in `__post_init__`, before anything is compiled, and fails with one sentence that
 says what to change. Keys prefixed `ENV_` are passed to
 `envs.make` (e.g. `ENV_PHYSICS=fast` -> `envs.make(name, physics="fast")`).
@@ -72,6 +73,7 @@ class Config:
     actor: str = "mlp"
     hidden: Optional[int] = None
     gru_hidden: int = 128  # ACTOR=gru: the GRU's hidden-state width (the paper's 128)
+    rnn_chunk: int = 0     # ACTOR=gru: PPO replays chunks of this many steps from the rollout's stored hidden states (MAPPO's data_chunk_length); 0 = whole rollouts per env
     share_params: bool = True
     log_std_init: float = -0.5
     # IPL reward model
@@ -177,14 +179,28 @@ class Config:
              f"TOTAL_STEPS={self.total_steps} is below one iteration ({self.batch_size} steps); "
              f"raise it or lower NUM_ENVS*ROLLOUT_LEN.")
         need(self.actor in ("mlp", "gru"), f"ACTOR={self.actor} is unknown; choose mlp or gru.")
-        if self.actor == "gru":
+        need(self.rnn_chunk >= 0, f"RNN_CHUNK={self.rnn_chunk} must be >= 0 (0 = replay whole rollouts).")
+        need(self.rnn_chunk == 0 or self.actor == "gru",
+             f"RNN_CHUNK={self.rnn_chunk} sets the recurrent actor's replay chunks; it needs ACTOR=gru.")
+        if self.actor == "gru" and self.rnn_chunk:
+            num_mb = self.batch_size // self.minibatch_size
+            need(self.rollout_len % self.rnn_chunk == 0,
+                 f"RNN_CHUNK={self.rnn_chunk} must divide ROLLOUT_LEN={self.rollout_len} (PPO replays "
+                 f"each env's rollout in chunks of RNN_CHUNK steps).")
+            chunks = self.rollout_len // self.rnn_chunk * self.num_envs
+            need(chunks % num_mb == 0,
+                 f"ACTOR=gru RNN_CHUNK={self.rnn_chunk} cuts the batch into {chunks} chunks "
+                 f"(ROLLOUT_LEN/RNN_CHUNK*NUM_ENVS), which the {num_mb} minibatches "
+                 f"(NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide; pick MINIBATCH_SIZE as RNN_CHUNK "
+                 f"times a divisor of {chunks}.")
+        elif self.actor == "gru":
             num_mb = self.batch_size // self.minibatch_size
             divisors = [k for k in range(1, self.num_envs + 1) if self.num_envs % k == 0]
             need(self.num_envs % num_mb == 0,
                  f"ACTOR=gru takes PPO minibatches of whole environments, so the {num_mb} minibatches "
                  f"(NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide NUM_ENVS={self.num_envs}; set "
                  f"MINIBATCH_SIZE to ROLLOUT_LEN={self.rollout_len} times a divisor of NUM_ENVS "
-                 f"({', '.join(str(self.rollout_len * k) for k in divisors)}).")
+                 f"({', '.join(str(self.rollout_len * k) for k in divisors)}), or set RNN_CHUNK.")
         need(self.mixer in ("linear", "hyper"), f"MIXER={self.mixer} is unknown; choose linear or hyper.")
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")

@@ -16,8 +16,12 @@ ENVIRONMENTS and splits them into `num_minibatches` groups of `E / num_minibatch
 group's log-probs are recomputed by replaying its full `[T]` sequences from the hidden state the
 rollout started from (`PPOBatch.carry0`), resetting it at episode starts (`PPOBatch.first`), with
 gradients through the whole sequence. Before the first update this replay reproduces the
-rollout's log-probs, so the first minibatch's ratio is 1. The losses then see the group's
-`T * E / num_minibatches` steps flattened, exactly as in the feed-forward case.
+rollout's log-probs, so the first minibatch's ratio is 1. With `RNN_CHUNK=L` (`time_chunks`, the
+MAPPO recurrent generator's `data_chunk_length`) each env's rollout is first cut into `T / L`
+sequences of L steps, each replayed from the hidden state the rollout stored at its start (computed
+by the collecting parameters, as in MAPPO), and the chunks are shuffled and grouped instead of the
+envs: the same minibatch sizes with L sequential steps per replay instead of T. The losses then
+see the group's `T * E / num_minibatches` steps flattened, exactly as in the feed-forward case.
 """
 from __future__ import annotations
 
@@ -163,6 +167,23 @@ def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformat
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=1e-5))
 
 
+def time_chunks(batch: PPOBatch, carries: jax.Array, chunk: int) -> PPOBatch:
+    """Recurrent batch `[T, E, ...]` -> `[L, (T / L) * E, ...]` (L = `chunk`): every env's rollout
+    cut into T / L sequences of L steps, each replayed from the hidden state that entered its first
+    step in the rollout (`carries [T, E, N, H]`, `Transition.carry`; MAPPO's `data_chunk_length`).
+    The chunks then take the place of envs: `env_minibatches` groups them. Before any update the
+    replay reproduces the rollout's log-probs, as the whole-rollout replay does."""
+    steps, num_envs = batch.obs.shape[:2]
+
+    def cut(x):   # [T, E, ...] -> [L, T/L * E, ...], chunk-major then env
+        x = x.reshape((steps // chunk, chunk) + x.shape[1:])
+        x = jnp.swapaxes(x, 0, 1)
+        return x.reshape((chunk, -1) + x.shape[3:])
+
+    carry0 = carries[::chunk].reshape((-1,) + carries.shape[2:])   # [T/L * E, N, H]
+    return jax.tree_util.tree_map(cut, batch._replace(carry0=()))._replace(carry0=carry0)
+
+
 def env_minibatches(batch: PPOBatch, perm: jax.Array, num_minibatches: int) -> PPOBatch:
     """Recurrent batch `[T, E, ...]` -> `[M, T, E/M, ...]`: the envs `perm [E]` in M groups
     (`carry0 [E, N, H] -> [M, E/M, N, H]`)."""
@@ -228,7 +249,8 @@ def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
     def epoch(carry, key):
         params, opt, batch = carry
         if recurrent:
-            shuffled = env_minibatches(batch, jax.random.permutation(key, config.num_envs), num_mb)
+            num_seqs = batch.carry0.shape[0]   # envs, or time chunks with RNN_CHUNK
+            shuffled = env_minibatches(batch, jax.random.permutation(key, num_seqs), num_mb)
         else:
             perm = jax.random.permutation(key, config.batch_size)
             shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((num_mb, mb) + x.shape[1:]), batch)

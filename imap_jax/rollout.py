@@ -49,6 +49,8 @@ class Transition(NamedTuple):
     episode_return: jax.Array     # []     dense return of the episode so far (final when done)
     episode_length: jax.Array     # []     int
     first: Any = ()               # []     bool: o_t is an episode's first (recurrent actor; () for MLP)
+    carry: Any = ()               # [N, H] the actor's hidden state entering step t, before the reset
+                                  #        at `first` (recurrent actor: PPO's RNN_CHUNK replay)
 
     @property
     def done(self) -> jax.Array:
@@ -213,6 +215,7 @@ def make_rollout(env, policy, num_steps: int):
             next_obs=ns.final_obs, next_global_state=ns.final_global_state,
             episode_return=ns.metrics["episode_return"], episode_length=ns.metrics["episode_length"],
             first=first if policy.recurrent else (),
+            carry=rs.actor_carry if policy.recurrent else (),
         )
         done = tr.done
         tape_len = rs.tape.terminated.shape[0]

@@ -265,6 +265,8 @@ class Trainer:
         )
         if self.policy.recurrent:  # time-major [T, E] sequences, replayed from the start carry
             batch = batch._replace(first=traj.first, carry0=state.rollout.start_carry)
+            if cfg.rnn_chunk:      # or [L, T/L * E] chunks, replayed from the carries stored at their starts
+                batch = ppo.time_chunks(batch, traj.carry, cfg.rnn_chunk)
         else:
             batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         key, key_ppo = jax.random.split(state.key)

@@ -141,6 +141,29 @@ def test_ppo_replay_reproduces_rollout_log_probs(rolled):
     assert np.max(np.abs(np.asarray(from_zero) - np.asarray(traj.log_prob))) > MOVED
 
 
+def test_chunked_replay_reproduces_rollout_log_probs(rolled):
+    """RNN_CHUNK: L-step chunks replayed from the carries stored at their starts give the rollout's
+    log-probs (ratio 1 before any update); the stored carries matter (chunks start mid-episode)."""
+    trainer, params, rs, traj, replay = rolled
+    L = 4
+    chunks = ppo.time_chunks(_batch(traj, rs.start_carry), traj.carry, L)
+    assert chunks.obs.shape[:2] == (L, T // L * E) and chunks.carry0.shape[0] == T // L * E
+    k, e = 2, 1                                  # chunk k of env e is sequence k * E + e
+    np.testing.assert_array_equal(chunks.obs[:, k * E + e], traj.obs[k * L:(k + 1) * L, e])
+    np.testing.assert_array_equal(chunks.carry0[k * E + e], traj.carry[k * L, e])
+    log_prob, _ = replay(params, chunks.carry0, chunks)
+    np.testing.assert_allclose(log_prob, chunks.log_prob, atol=TOL)
+    from_zero, _ = replay(params, jnp.zeros_like(chunks.carry0), chunks)
+    assert np.max(np.abs(np.asarray(from_zero) - np.asarray(chunks.log_prob))) > MOVED
+
+
+def test_gru_training_iterations_with_time_chunks():
+    trainer = Trainer(_config("toy_discrete", "ALGO=sparse_mappo", "RNN_CHUNK=3", "NUM_ENVS=2",
+                              f"MINIBATCH_SIZE={T // 2}", f"TOTAL_STEPS={2 * T}"))
+    assert trainer.config.num_minibatches == 4    # more minibatches than envs: only chunks allow it
+    _check_trained(trainer, *_trained(trainer, 2), 2)
+
+
 @pytest.fixture(scope="module")
 def toy_trained(discrete):
     trainer, state0, collect, learn = discrete
@@ -244,6 +267,10 @@ def test_gru_training_iterations_on_combat():
     (["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6"],
      "set MINIBATCH_SIZE to ROLLOUT_LEN=4 times a divisor of NUM_ENVS (4, 8, 12, 24)"),
     (["ENV=toy_discrete", "ACTOR=gru", "GRU_HIDDEN=0"], "GRU_HIDDEN=0 must be at least 1"),
+    (["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=4", "ROLLOUT_LEN=12", "MINIBATCH_SIZE=12", "RNN_CHUNK=5"], "RNN_CHUNK=5 must divide ROLLOUT_LEN=12"),
+    (["ENV=toy_discrete", "NUM_ENVS=4", "ROLLOUT_LEN=12", "MINIBATCH_SIZE=12", "RNN_CHUNK=4"], "it needs ACTOR=gru"),
+    (["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=3", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=2", "RNN_CHUNK=4"],
+     "cuts the batch into 3 chunks (ROLLOUT_LEN/RNN_CHUNK*NUM_ENVS), which the 6 minibatches"),
 ])
 def test_gru_config_errors(args, phrase):
     with pytest.raises(ConfigError) as err:
@@ -257,3 +284,6 @@ def test_gru_config_accepts_env_groups_and_mlp_keeps_step_minibatches():
     assert (cfg.num_minibatches, cfg.num_envs // cfg.num_minibatches) == (3, 2)
     # the same minibatch split is fine for the MLP actor, which shuffles steps
     parse_overrides(["ENV=toy_discrete", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6"])
+    # and for the GRU actor with time chunks (12 two-step chunks in 4 minibatches)
+    parse_overrides(["ENV=toy_discrete", "ACTOR=gru", "NUM_ENVS=6", "ROLLOUT_LEN=4", "MINIBATCH_SIZE=6",
+                     "RNN_CHUNK=2"])
