@@ -8,7 +8,7 @@ or the argmax over available actions; a recurrent actor (ACTOR=gru) carries its 
 through the episode, from zeros at the first step. Each seed of the checkpoint plays `EPISODES`
 episodes in parallel envs; an episode's score is the env's `episode_return` (the total true reward, whatever
 reward the agents were trained on) and, where the env reports it (the combat grid), `won`.
-Prints per-seed and overall mean return and win rate.
+Prints per-seed and overall mean return and win rate, and writes them to `<run dir>/eval.json`.
 
 Videos (`VIDEO=<file.gif|file.mp4>`): one deterministic episode of seed 0. MaMuJoCo tasks are
 rendered off screen with `mujoco.Renderer` (`envs.mamujoco.render`: the tracking camera, the
@@ -35,6 +35,7 @@ from imap_jax.checkpoint import CKPT_DIR, Checkpointer, ResumeError, config_of
 from imap_jax.config import ConfigError, key_value
 
 DEFAULT_EPISODES = 10
+EVAL_FILE = "eval.json"   # `eval` writes its result here too, in the run folder
 WON_KEY = "won"
 RENDER_MODULE = "envs.combat.render"
 COMBAT_FRAME_MS = 120
@@ -290,5 +291,6 @@ def main(args: List[str]) -> int:
             return 2
     elif config.family == "combat":
         result["video"] = render_episode(trainer, first_actor, run_dir / "episode.gif")
+    (run_dir / EVAL_FILE).write_text(json.dumps(result, indent=2))   # the last evaluation, beside its run
     print(json.dumps(result, indent=2))
     return 0

@@ -110,6 +110,7 @@ def test_eval_loads_the_checkpoint_and_plays_the_deterministic_policy(runs, caps
     out = json.loads(capsys.readouterr().out)
     assert out["iteration"] == ITERS and len(out["return_per_seed"]) == 2
     np.testing.assert_allclose(out["mean_return"], scores["return"].mean(), rtol=1e-6)
+    assert json.loads((straight / evaluate.EVAL_FILE).read_text()) == out   # kept beside the run
     assert cli.main(["eval", f"RUN={straight / 'nope'}"]) == 2
 
 
