@@ -95,6 +95,13 @@ def markdown_table(runs: Sequence[Run], reps: int = 2000, digits: int = 1) -> st
     )
 
 
+def _axis_label(runs: Sequence[Run], env: str, default: str) -> str:
+    """The score's name on one task's panel: a win rate where the runs recorded wins (combat)."""
+    if any(r["env"] == env and r.get("eval_won") is not None for r in runs):
+        return "win rate (%)"
+    return default
+
+
 def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") -> Path:
     """Learning curves: mean over seeds with a +-std band, one panel per task."""
     import matplotlib
@@ -117,7 +124,7 @@ def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") 
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ax.set_title(env)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel(_axis_label(runs, env, ylabel))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
@@ -141,7 +148,7 @@ def plot_boxes(runs: Sequence[Run], out: Path, ylabel: str = "final score") -> P
         ax.boxplot([scores[(a, env)] for a in present])
         ax.set_xticks(range(1, len(present) + 1), present, rotation=30, fontsize=8)
         ax.set_title(env)
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel(_axis_label(runs, env, ylabel))
         ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(out, dpi=110)

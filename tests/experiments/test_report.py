@@ -97,3 +97,11 @@ def test_marl_eval_layout_with_per_episode_scores_and_from_older_results(tmp_pat
     assert combat["step_0"] == {"step_count": 64, "episode_return": [1.0, 2.0], "win_rate": [50.0]}
     assert combat["absolute_metrics"]["win_rate"] == [75.0]
     assert data["mamujoco"]["swimmer_2x1"]["imap"]["seed_0"]["absolute_metrics"] == {"episode_return": [7.0]}
+
+
+def test_panels_name_the_score_a_win_rate_where_wins_were_recorded():
+    combat = {"env": "protoss_5_vs_5", "algo": "imap", "eval_won": [[1.0, 0.0]]}
+    mujoco = {"env": "hopper_3x1", "algo": "imap"}
+    runs = [combat, mujoco]
+    assert report._axis_label(runs, "protoss_5_vs_5", "episode return") == "win rate (%)"
+    assert report._axis_label(runs, "hopper_3x1", "episode return") == "episode return"
