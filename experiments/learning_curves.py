@@ -15,7 +15,12 @@ from typing import List, Sequence
 
 import numpy as np
 
-RETURN_KEY = "train/episode_return"
+from imap_jax.checkpoint import CONFIG_FILE, METRICS_FILE
+from imap_jax.config import key_value
+from imap_jax.evaluate import EVAL_FILE
+from imap_jax.train import RETURN_KEY
+
+OPTIONS = ("out", "window")
 
 
 def smoothed(values: np.ndarray, window: int) -> np.ndarray:
@@ -30,17 +35,17 @@ def smoothed(values: np.ndarray, window: int) -> np.ndarray:
 
 def curve(run_dir: Path):
     """`-> (env_steps [K], training return [K])` from a run's metrics.jsonl (NaN where no episode ended)."""
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
     steps = np.array([r["env_steps"] for r in rows], float)
     ret = np.array([np.nan if r.get(RETURN_KEY) is None else r[RETURN_KEY] for r in rows], float)
     return steps, ret
 
 
 def label(run_dir: Path) -> str:
-    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg = json.loads((run_dir / CONFIG_FILE).read_text())
     cfg = cfg.get("config", cfg)
     text = f"{cfg.get('env', run_dir.name)} {cfg.get('algo', '')}".strip()
-    ev = run_dir / "eval.json"
+    ev = run_dir / EVAL_FILE
     if ev.exists():
         result = json.loads(ev.read_text())
         if "win_rate" in result:
@@ -51,20 +56,21 @@ def label(run_dir: Path) -> str:
 
 
 def main(argv: Sequence[str]) -> int:
-    opts = dict(a.split("=", 1) for a in argv if "=" in a and not Path(a).exists())
-    runs: List[Path] = [Path(a) for a in argv if a not in {f"{k}={v}" for k, v in opts.items()}]
+    is_option = lambda a: "=" in a and key_value(a)[0] in OPTIONS  # noqa: E731
+    opts = dict(key_value(a) for a in argv if is_option(a))
+    runs: List[Path] = [Path(a) for a in argv if not is_option(a)]
     if not runs:
         print(__doc__)
         return 2
-    missing = [str(r) for r in runs if not (r / "metrics.jsonl").exists()]
+    missing = [str(r) for r in runs if not (r / METRICS_FILE).exists()]
     if missing:
-        print(f"error: no metrics.jsonl in {', '.join(missing)}", file=sys.stderr)
+        print(f"error: no {METRICS_FILE} in {', '.join(missing)}", file=sys.stderr)
         return 2
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    window = int(opts.get("WINDOW", 100))
+    window = int(opts.get("window", 100))
     fig, ax = plt.subplots(figsize=(7, 4))
     for run in runs:
         steps, ret = curve(run)
@@ -73,7 +79,7 @@ def main(argv: Sequence[str]) -> int:
     ax.set_ylabel(f"training return (mean of {window} iterations)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    out = Path(opts.get("OUT", "learning_curves.png"))
+    out = Path(opts.get("out", "learning_curves.png"))
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     print(f"wrote {out}")

@@ -182,8 +182,8 @@ class Config:
         need(self.rnn_chunk >= 0, f"RNN_CHUNK={self.rnn_chunk} must be >= 0 (0 = replay whole rollouts).")
         need(self.rnn_chunk == 0 or self.actor == "gru",
              f"RNN_CHUNK={self.rnn_chunk} sets the recurrent actor's replay chunks; it needs ACTOR=gru.")
+        num_mb = self.batch_size // self.minibatch_size   # num_minibatches is derived after validation
         if self.actor == "gru" and self.rnn_chunk:
-            num_mb = self.batch_size // self.minibatch_size
             need(self.rollout_len % self.rnn_chunk == 0,
                  f"RNN_CHUNK={self.rnn_chunk} must divide ROLLOUT_LEN={self.rollout_len} (PPO replays "
                  f"each env's rollout in chunks of RNN_CHUNK steps).")
@@ -194,7 +194,6 @@ class Config:
                  f"(NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide; pick MINIBATCH_SIZE as RNN_CHUNK "
                  f"times a divisor of {chunks}.")
         elif self.actor == "gru":
-            num_mb = self.batch_size // self.minibatch_size
             divisors = [k for k in range(1, self.num_envs + 1) if self.num_envs % k == 0]
             need(self.num_envs % num_mb == 0,
                  f"ACTOR=gru takes PPO minibatches of whole environments, so the {num_mb} minibatches "

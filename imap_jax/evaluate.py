@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import ACTION_BOUND
-from imap_jax.checkpoint import CKPT_DIR, Checkpointer, ResumeError, config_of
+from imap_jax.checkpoint import CKPT_DIR, Checkpointer, ResumeError, config_of, write_json_atomic
 from imap_jax.config import ConfigError, key_value
 
 DEFAULT_EPISODES = 10
@@ -291,6 +291,6 @@ def main(args: List[str]) -> int:
             return 2
     elif config.family == "combat":
         result["video"] = render_episode(trainer, first_actor, run_dir / "episode.gif")
-    (run_dir / EVAL_FILE).write_text(json.dumps(result, indent=2))   # the last evaluation, beside its run
+    write_json_atomic(run_dir / EVAL_FILE, result)   # the last evaluation, beside its run
     print(json.dumps(result, indent=2))
     return 0

@@ -173,7 +173,7 @@ def time_chunks(batch: PPOBatch, carries: jax.Array, chunk: int) -> PPOBatch:
     step in the rollout (`carries [T, E, N, H]`, `Transition.carry`; MAPPO's `data_chunk_length`).
     The chunks then take the place of envs: `env_minibatches` groups them. Before any update the
     replay reproduces the rollout's log-probs, as the whole-rollout replay does."""
-    steps, num_envs = batch.obs.shape[:2]
+    steps = batch.obs.shape[0]
 
     def cut(x):   # [T, E, ...] -> [L, T/L * E, ...], chunk-major then env
         x = x.reshape((steps // chunk, chunk) + x.shape[1:])
