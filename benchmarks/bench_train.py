@@ -35,6 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
+from timing import mean_time  # noqa: E402
 
 BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast", "time_seeds": 1}
 GIB = 2.0 ** 30
@@ -50,16 +51,6 @@ def _split_args(argv):
         else:
             rest.append(arg)
     return extra, rest
-
-
-def _timed(fn, *args, repeats=1):
-    out = fn(*args)
-    jax.block_until_ready(out)          # compile + warm-up
-    start = time.perf_counter()
-    for _ in range(repeats):
-        out = fn(*args)
-        jax.block_until_ready(out)
-    return (time.perf_counter() - start) / repeats, out
 
 
 def main(argv):
@@ -88,9 +79,9 @@ def main(argv):
         return s
 
     state = jax.jit(trainer.init)(key)
-    t_env, _ = _timed(jax.jit(env_only), state.rollout.env_state, key, repeats=extra["iters"])
+    t_env, _ = mean_time(jax.jit(env_only), state.rollout.env_state, key, repeats=extra["iters"])
     rollout = jax.jit(trainer.rollout)
-    t_roll, _ = _timed(rollout, state.params.actor, state.rollout, key, repeats=extra["iters"])
+    t_roll, _ = mean_time(rollout, state.params.actor, state.rollout, key, repeats=extra["iters"])
     t_train, compile_s = _time_iterations(trainer, key, extra["iters"])
     sps = lambda t: steps / t  # noqa: E731
     physics = getattr(env, "physics", None)
@@ -106,7 +97,7 @@ def main(argv):
         del other
     if extra["breakdown"]:
         plain = trainer if not trainer.source.uses_preferences else Trainer(cfg.replace(algo="sparse_mappo"))
-        t_plain, _ = _timed(jax.jit(plain.iteration), jax.jit(plain.init)(key), repeats=extra["iters"])
+        t_plain, _ = mean_time(jax.jit(plain.iteration), jax.jit(plain.init)(key), repeats=extra["iters"])
         t_ppo = t_plain - t_roll
         print(f"breakdown per iteration: env {t_env:.2f} s, rollout {t_roll:.2f} s, "
               f"PPO + advantages (sparse_mappo iteration - rollout) {t_ppo:.2f} s, "
@@ -129,7 +120,7 @@ def main(argv):
               f"total {total / GIB:.2f} GiB (goal: fits 8 GiB)")
     if extra["time_seeds"]:
         seeded = jax.jit(jax.vmap(trainer.init))(keys)
-        t_seeds, _ = _timed(lambda s: chunk(s)[0], seeded, repeats=extra["iters"])
+        t_seeds, _ = mean_time(lambda s: chunk(s)[0], seeded, repeats=extra["iters"])
         rate = seeds * steps / t_seeds
         budget = 10e6 * 5 / rate / 3600
         print(f"{seeds} vmapped seeds: {rate:10.0f} env steps/s in all ({t_seeds:.2f} s per iteration); "
@@ -177,7 +168,7 @@ def matmul_peak(rows, width, repeats=3):
     def run(a, w):
         return jax.lax.fori_loop(0, chain, lambda i, x: x @ w, a)
 
-    best, _ = min((_timed(run, a, w) for _ in range(repeats)), key=lambda r: r[0])
+    best, _ = min((mean_time(run, a, w) for _ in range(repeats)), key=lambda r: r[0])
     return chain * 2 * rows * width * width / best
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 
 import jax
 
@@ -21,15 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from imap_jax.config import parse_overrides  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
-
-
-def timed(fn, *args, repeats=4):
-    """Seconds per call after a compile + warm-up call."""
-    jax.block_until_ready(fn(*args))
-    start = time.perf_counter()
-    for _ in range(repeats):
-        jax.block_until_ready(fn(*args))
-    return (time.perf_counter() - start) / repeats
+from timing import mean_time  # noqa: E402
 
 
 def main(argv):
@@ -43,9 +34,9 @@ def main(argv):
     p, valid = jax.jit(jax.vmap(trainer.label))(states, pairs)
     batch = (states, traj, pairs, p, valid)
     one = jax.tree_util.tree_map(lambda x: x[0], batch)
-    t_one = timed(jax.jit(trainer.learn), *one)
-    t_vmap = timed(jax.jit(jax.vmap(trainer.learn)), *batch)
-    t_map = timed(jax.jit(lambda *b: jax.lax.map(lambda x: trainer.learn(*x), b)), *batch)
+    t_one = mean_time(jax.jit(trainer.learn), *one, repeats=4)[0]
+    t_vmap = mean_time(jax.jit(jax.vmap(trainer.learn)), *batch, repeats=4)[0]
+    t_map = mean_time(jax.jit(lambda *b: jax.lax.map(lambda x: trainer.learn(*x), b)), *batch, repeats=4)[0]
     print(f"{trainer.config.env}, {trainer.config.algo}, jax {jax.__version__}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"learn, 1 seed: {t_one:.3f} s; {seeds} seeds vmapped: {t_vmap:.3f} s ({t_vmap / seeds:.3f} s per seed, "

@@ -29,6 +29,18 @@ def best_time(fn: Callable[[], object], repeats: int) -> Tuple[float, float]:
     return first, best
 
 
+def mean_time(fn: Callable[..., object], *args, repeats: int = 1) -> Tuple[float, object]:
+    """`(mean seconds of `repeats` calls, last output)` of `fn(*args)` after one compile +
+    warm-up call; for calls whose run-to-run spread is part of the figure (a whole iteration)."""
+    out = fn(*args)
+    jax.block_until_ready(out)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(*args)
+        jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeats, out
+
+
 def time_compiled(run: Callable[[jax.Array], jax.Array], repeats: int) -> Tuple[float, float]:
     """`best_time` of jitted `run(key)` with a fresh key per call: `(compile s, best s)`."""
     keys = iter([jax.random.PRNGKey(i) for i in range(repeats + 1)])

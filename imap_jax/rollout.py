@@ -50,7 +50,7 @@ class Transition(NamedTuple):
     episode_length: jax.Array     # []     int
     first: Any = ()               # []     bool: o_t is an episode's first (recurrent actor; () for MLP)
     carry: Any = ()               # [N, H] the actor's hidden state entering step t, before the reset
-                                  #        at `first` (recurrent actor: PPO's RNN_CHUNK replay)
+                                  #        at `first`; only when the rollout stores it (RNN_CHUNK > 0)
 
     @property
     def done(self) -> jax.Array:
@@ -193,11 +193,15 @@ def _write_index(index: EpisodeIndex, done, env_ids, start, length, sparse_ret, 
     )
 
 
-def make_rollout(env, policy, num_steps: int):
+def make_rollout(env, policy, num_steps: int, store_carry: bool = False):
     """Build `rollout(actor_params, rollout_state, key) -> (rollout_state, Transition [T, E, ...])`.
 
     A recurrent policy steps its hidden state `rollout_state.actor_carry` (reset where `first`);
-    the returned state's `start_carry` is the hidden state this rollout started from."""
+    the returned state's `start_carry` is the hidden state this rollout started from. With
+    `store_carry` (recurrent only) every step's entering hidden state is kept in `Transition.carry`
+    (`[T, E, N, H]`, what PPO's RNN_CHUNK replay starts its chunks from); without it the field is
+    `()`, so a trajectory that leaves the jit (the host-judge path) does not carry it."""
+    keep_carry = bool(store_carry and policy.recurrent)
 
     def step(carry, key_t):
         actor_params, rs = carry
@@ -215,7 +219,7 @@ def make_rollout(env, policy, num_steps: int):
             next_obs=ns.final_obs, next_global_state=ns.final_global_state,
             episode_return=ns.metrics["episode_return"], episode_length=ns.metrics["episode_length"],
             first=first if policy.recurrent else (),
-            carry=rs.actor_carry if policy.recurrent else (),
+            carry=rs.actor_carry if keep_carry else (),
         )
         done = tr.done
         tape_len = rs.tape.terminated.shape[0]

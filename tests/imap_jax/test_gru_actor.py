@@ -7,7 +7,7 @@ import pytest
 
 from imap_jax import evaluate, networks, ppo
 from imap_jax.config import ConfigError, parse_overrides
-from imap_jax.rollout import init_rollout_state
+from imap_jax.rollout import init_rollout_state, make_rollout
 from imap_jax.train import Trainer
 
 EP_LEN, T, E = 5, 12, 4    # T not a multiple of EP_LEN: the second rollout starts mid-episode
@@ -143,8 +143,14 @@ def test_ppo_replay_reproduces_rollout_log_probs(rolled):
 
 def test_chunked_replay_reproduces_rollout_log_probs(rolled):
     """RNN_CHUNK: L-step chunks replayed from the carries stored at their starts give the rollout's
-    log-probs (ratio 1 before any update); the stored carries matter (chunks start mid-episode)."""
+    log-probs (ratio 1 before any update); the stored carries matter (chunks start mid-episode).
+    Only a rollout built with `store_carry` keeps them: the trainer's, at RNN_CHUNK=0, does not."""
     trainer, params, rs, traj, replay = rolled
+    assert traj.carry == ()
+    rs, traj = jax.jit(make_rollout(trainer.env, trainer.policy, T, store_carry=True))(
+        params, rs, jax.random.PRNGKey(4))
+    assert traj.carry.shape == (T, E, trainer.env.num_agents, GRU)
+    np.testing.assert_array_equal(traj.carry[0], rs.start_carry)
     L = 4
     chunks = ppo.time_chunks(_batch(traj, rs.start_carry), traj.carry, L)
     assert chunks.obs.shape[:2] == (L, T // L * E) and chunks.carry0.shape[0] == T // L * E
