@@ -95,11 +95,20 @@ def markdown_table(runs: Sequence[Run], reps: int = 2000, digits: int = 1) -> st
     )
 
 
+WIN_RATE_LABEL = "win rate (%)"
+
+
 def _axis_label(runs: Sequence[Run], env: str, default: str) -> str:
     """The score's name on one task's panel: a win rate where the runs recorded wins (combat)."""
     if any(r["env"] == env and r.get("eval_won") is not None for r in runs):
-        return "win rate (%)"
+        return WIN_RATE_LABEL
     return default
+
+
+def _band(mean: np.ndarray, std: np.ndarray, rate: bool):
+    """The +-std band of a curve; a win rate's band is clipped to [0, 100] (a rate cannot leave it)."""
+    low, high = mean - std, mean + std
+    return (np.clip(low, 0.0, 100.0), np.clip(high, 0.0, 100.0)) if rate else (low, high)
 
 
 def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") -> Path:
@@ -121,7 +130,8 @@ def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") 
             ys = np.stack([np.asarray(r["curve"][:length], np.float64) for r in curves])
             mean, std = ys.mean(0), ys.std(0)
             ax.plot(steps, mean, label=algo)
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            ax.fill_between(steps, *_band(mean, std, _axis_label(runs, env, ylabel) == WIN_RATE_LABEL),
+                            alpha=0.2)
         ax.set_title(env)
         ax.set_xlabel("env steps")
         ax.set_ylabel(_axis_label(runs, env, ylabel))

@@ -105,3 +105,13 @@ def test_panels_name_the_score_a_win_rate_where_wins_were_recorded():
     runs = [combat, mujoco]
     assert report._axis_label(runs, "protoss_5_vs_5", "episode return") == "win rate (%)"
     assert report._axis_label(runs, "hopper_3x1", "episode return") == "episode return"
+
+
+def test_a_win_rate_band_stays_inside_0_100_and_a_return_band_is_left_alone():
+    mean, std = np.array([5.0, 50.0, 95.0]), np.array([10.0, 10.0, 10.0])
+    low, high = report._band(mean, std, rate=True)
+    np.testing.assert_array_equal(low, [0.0, 40.0, 85.0])
+    np.testing.assert_array_equal(high, [15.0, 60.0, 100.0])
+    low, high = report._band(mean, std, rate=False)
+    np.testing.assert_array_equal(low, [-5.0, 40.0, 85.0])
+
