@@ -121,6 +121,7 @@ def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") 
     envs, algos = _ordered(runs, "env"), _ordered(runs, "algo")
     fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs):
+        label = _axis_label(runs, env, ylabel)
         for algo in algos:
             curves = [r for r in runs if r["env"] == env and r["algo"] == algo and r.get("curve")]
             if not curves:
@@ -130,11 +131,10 @@ def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") 
             ys = np.stack([np.asarray(r["curve"][:length], np.float64) for r in curves])
             mean, std = ys.mean(0), ys.std(0)
             ax.plot(steps, mean, label=algo)
-            ax.fill_between(steps, *_band(mean, std, _axis_label(runs, env, ylabel) == WIN_RATE_LABEL),
-                            alpha=0.2)
+            ax.fill_between(steps, *_band(mean, std, label == WIN_RATE_LABEL), alpha=0.2)
         ax.set_title(env)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(_axis_label(runs, env, ylabel))
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()

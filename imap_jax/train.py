@@ -108,8 +108,7 @@ class Trainer:
         gru_hidden = config.gru_hidden if config.actor == "gru" else None
         self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init, gru_hidden)
         self.critic = networks.Critic(hidden)
-        self.rollout = make_rollout(env, self.policy, config.rollout_len,
-                                    store_carry=config.actor == "gru" and config.rnn_chunk > 0)
+        self.rollout = make_rollout(env, self.policy, config.rollout_len, store_carry=config.rnn_chunk > 0)
         self.ppo_init, self.ppo_update = ppo.make_ppo_update(
             self.policy, self.critic, config, ppo.POLICY_LOSSES[self.variant.policy_loss])
 

@@ -114,4 +114,3 @@ def test_a_win_rate_band_stays_inside_0_100_and_a_return_band_is_left_alone():
     np.testing.assert_array_equal(high, [15.0, 60.0, 100.0])
     low, high = report._band(mean, std, rate=False)
     np.testing.assert_array_equal(low, [-5.0, 40.0, 85.0])
-
