@@ -85,6 +85,9 @@ class Config:
     rm_input_norm: bool = True  # LayerNorm on q_i / v_i inputs (not in the paper)
     rm_out_scale: float = 0.01  # q_i / v_i output-layer init scale: implicit rewards start near 0
     rm_v_data: str = "rollout"  # V-step data: "rollout" (collected transitions D, the paper) | "pairs"
+    rm_warmup: int = 0          # PPO reads the env's sparse reward until the reward model has been trained
+    #                             on this many labelled pairs (per seed); 0 = off, Algorithm 1 as written
+    #                             (not in the paper; docs/trainer.md, "Before the first preference")
     beta: float = 2.0
     chi2_coef: float = 0.5
     local_chi2_coef: float = 0.0
@@ -169,6 +172,7 @@ class Config:
         need(self.rm_v_data != "rollout" or self.batch_size >= self.rm_steps,
              f"RM_V_DATA=rollout splits the NUM_ENVS*ROLLOUT_LEN={self.batch_size} collected steps into "
              f"RM_STEPS={self.rm_steps} V-step minibatches; lower RM_STEPS to at most {self.batch_size}.")
+        need(self.rm_warmup >= 0, f"RM_WARMUP={self.rm_warmup} must be >= 0 (0 = off).")
         need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
         need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
         need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")

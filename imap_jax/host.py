@@ -154,13 +154,20 @@ def _rewrite_rows(path: Path, rows: List[Dict[str, Any]]) -> None:
     tmp.replace(path)
 
 
+# metrics also written per seed (`<name>_per_seed`), where present: a seed that collapses while the
+# others learn shows in its own return, policy entropy and labelled-pair count
+PER_SEED_KEYS = (RETURN_KEY, "ppo/entropy", "rm/valid_pairs", "rm/ready")
+
+
 def _row(metrics: Dict[str, np.ndarray], j: int, it: int, steps_per_iter: int, time_s: float):
-    """One metrics.jsonl row: seed means of iteration column `j`, plus per-seed returns."""
+    """One metrics.jsonl row: seed means of iteration column `j`, plus `PER_SEED_KEYS` per seed."""
     row = {"iteration": it, "env_steps": it * steps_per_iter, "time_s": round(time_s, 2)}
     for name, arr in metrics.items():
         col = np.asarray(arr[:, j], np.float64)
         row[name] = _to_json(np.nanmean(col)) if np.any(~np.isnan(col)) else None
-    row[RETURN_KEY + "_per_seed"] = [_to_json(x) for x in metrics[RETURN_KEY][:, j]]
+    for name in PER_SEED_KEYS:
+        if name in metrics:
+            row[name + "_per_seed"] = [_to_json(x) for x in metrics[name][:, j]]
     return row
 
 

@@ -49,6 +49,7 @@ class TrainState(NamedTuple):
     key: jax.Array
     iteration: jax.Array   # [] int32
     pref: Any = ()         # preferences.PrefBuffer when PREF_BUFFER > 0; () (no leaves) otherwise
+    labelled: Any = ()     # [] float32 labelled pairs the reward model has been trained on, RM_WARMUP > 0; ()
 
 
 class Advantages(NamedTuple):
@@ -96,6 +97,11 @@ class Trainer:
                 f"{self.variant.reward_source!r} has no local rewards; use a global-advantage variant.")
         if self.variant.policy_loss not in ppo.POLICY_LOSSES:
             raise ConfigError(f"policy loss {self.variant.policy_loss!r} of ALGO={config.algo} is not registered.")
+        if config.rm_warmup and not (self.source.uses_preferences and self.variant.policy_loss == "ppo"):
+            raise ConfigError(
+                f"RM_WARMUP={config.rm_warmup} holds PPO's advantages on the sparse reward until a reward "
+                f"model has labels; ALGO={config.algo} has no preference-trained reward or no PPO loss; "
+                f"set RM_WARMUP=0.")
         self.judge = registry.get_judge(config.judge, env, config) if self.source.uses_preferences else None
         self.host_judge = bool(self.judge is not None and (self.judge.host or config.split_update))
         self.tape_len = config.tape_len or TAPE_EPISODES * env.episode_length
@@ -129,8 +135,9 @@ class Trainer:
         if self.uses_pref_buffer:
             pref = preferences.pref_buffer_init(rollout.tape, rollout.index, self.config.pref_buffer,
                                                 self.env.episode_length)
+        labelled = jnp.zeros((), jnp.float32) if self.config.rm_warmup else ()
         return TrainState(params, self.ppo_init(params), ppo.value_norm_init(),
-                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32), pref)
+                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32), pref, labelled)
 
     # -- collect: rollout + pair sampling --------------------------------------------------------
     def collect(self, state: TrainState):
@@ -224,6 +231,21 @@ class Trainer:
                       "rm/decomp_gap": jnp.mean(jnp.abs(reward_gap))}
         return Advantages(raw_value, value, adv_tot, adv_local, returns, checks)
 
+    def warmup_advantages(self, adv: Advantages, critic_params, value_norm: ppo.ValueNorm,
+                          traj: Transition, labelled: jax.Array):
+        """RM_WARMUP: `adv` while fewer than RM_WARMUP labelled pairs (`labelled`, []) have trained
+        the reward model, the advantages of the env's own (sparse) reward `traj.reward` instead,
+        A_tot for every actor's stream too; `-> (Advantages, ready [] float32)`. An untrained model's
+        rewards are a fixed random function of (o, a) that normalised advantages amplify into a
+        confident policy; with the rule judge and no wins every pair is a tie, so that can last."""
+        ready = labelled >= self.config.rm_warmup
+        sparse = self.advantages(critic_params, value_norm, traj, algorithms.EnvRewardSource().rewards((), traj))
+        pick = lambda model, env: jnp.where(ready, model, env)  # noqa: E731
+        local = None if adv.adv_local is None else pick(adv.adv_local, sparse.adv_tot[..., None])
+        adv = adv._replace(adv_tot=pick(adv.adv_tot, sparse.adv_tot), adv_local=local,
+                           returns=pick(adv.returns, sparse.returns))
+        return adv, ready.astype(jnp.float32)
+
     def agent_advantages(self, adv: Advantages) -> jax.Array:
         """`[T, E, N]`: the stream each actor's PPO loss reads (before ADV_NORM): A^loc_i with a
         local-advantage variant (IMAP-LA), A_tot for every actor otherwise."""
@@ -251,6 +273,11 @@ class Trainer:
         rewards = self.source.rewards(rm_state, traj)
 
         adv = self.advantages(state.params.critic, state.value_norm, traj, rewards)
+        labelled, warmup_metrics = state.labelled, {}
+        if cfg.rm_warmup:            # the pairs this iteration's reward-model steps were trained on count
+            labelled = labelled + jnp.sum(valid).astype(jnp.float32)
+            adv, ready = self.warmup_advantages(adv, state.params.critic, state.value_norm, traj, labelled)
+            warmup_metrics = {"rm/labelled": labelled, "rm/ready": ready}
         raw_value, returns = adv.raw_value, adv.returns
         adv_agents = ppo.apply_advantage_norm(self.agent_advantages(adv), cfg.adv_norm)
         vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
@@ -271,7 +298,7 @@ class Trainer:
             batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         key, key_ppo = jax.random.split(state.key)
         params, opt, ppo_metrics = self.ppo_update(state.params, state.opt, batch, key_ppo)
-        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics, **pref_metrics)
+        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics, **pref_metrics, **warmup_metrics)
         metrics["train/reward_mean"] = jnp.mean(rewards.global_reward)
         metrics["train/reward_std"] = jnp.std(rewards.global_reward)
         if rewards.weights is not None:
@@ -279,7 +306,7 @@ class Trainer:
             metrics["rm/w_min"] = jnp.min(rewards.weights)
             metrics.update(adv.checks)
         new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
-                               state.rollout, key, state.iteration + 1, state.pref)
+                               state.rollout, key, state.iteration + 1, state.pref, labelled)
         return new_state, metrics
 
     def _q_minus_v(self, rewards) -> jax.Array:
