@@ -60,6 +60,8 @@ IMAP = ("imap", ("ALGO=imap", "JUDGE=rule"))
 IMAP_LLM = ("imap_llm", ("ALGO=imap", "JUDGE=llm"))
 IMAP_FEATURES = ("imap_features", ("ALGO=imap", "JUDGE=features"))
 IMAP_GA = ("imap_ga", ("ALGO=imap_ga", "JUDGE=rule"))
+# not in the paper: PPO on the sparse reward until the first labelled pair (docs/trainer.md)
+IMAP_WARMUP = ("imap_warmup", ("ALGO=imap", "JUDGE=rule", "RM_WARMUP=1"))
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,7 @@ class Experiment:
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP, IMAP_GA),
                "Table 'Performance on MAMuJoCo tasks' (total episode reward)"),
-    Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_FEATURES, IMAP_LLM),
+    Experiment("combat", COMBAT_SCENARIOS, BASELINES + (IMAP, IMAP_FEATURES, IMAP_LLM, IMAP_WARMUP),
                "Table 'Performance comparison on SMACv2 scenarios' (win rate %)"),
     Experiment("ablation", MAMUJOCO_TASKS + COMBAT_SCENARIOS, (IMAP_GA, IMAP),
                "Ablation 1: IMAP-GA (one global advantage) vs IMAP-LA (dual streams)"),
