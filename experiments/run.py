@@ -61,7 +61,7 @@ IMAP_LLM = ("imap_llm", ("ALGO=imap", "JUDGE=llm"))
 IMAP_FEATURES = ("imap_features", ("ALGO=imap", "JUDGE=features"))
 IMAP_GA = ("imap_ga", ("ALGO=imap_ga", "JUDGE=rule"))
 # not in the paper: PPO on the sparse reward until the first labelled pair (docs/trainer.md)
-IMAP_WARMUP = ("imap_warmup", ("ALGO=imap", "JUDGE=rule", "RM_WARMUP=1"))
+IMAP_WARMUP = ("imap_warmup", ("ALGO=imap", "JUDGE=rule", "RM_WARMUP=100"))
 
 
 @dataclass(frozen=True)
