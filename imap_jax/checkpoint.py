@@ -99,12 +99,20 @@ class Checkpointer:
         abstract = jax.tree_util.tree_map(
             lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), jax.device_get(like)
         )
-        out = self._manager.restore(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            out = self._manager.restore(
+                int(step),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except ValueError as err:
+            if "tree structures do not match" not in str(err):
+                raise
+            raise ResumeError(
+                f"checkpoint {self.directory / str(step)} holds a state of another structure than "
+                f"this code's (a TrainState field added or removed since it was written, e.g. "
+                f"TrainState.labelled); resume it with the code that wrote it") from None
         return out["state"], dict(out["meta"])
 
     def restore_latest(self, like: Any) -> Optional[Tuple[Any, Dict[str, Any]]]:

@@ -188,3 +188,25 @@ def test_load_policy_reads_the_exported_actor_and_acts_like_the_trained_state(ru
         imap_jax.load_policy(straight, seed=2)
     with pytest.raises(FileNotFoundError, match="config.json"):
         imap_jax.load_policy(straight / "nope")
+
+
+def test_a_checkpoint_of_another_state_structure_is_refused_in_one_sentence(tmp_path):
+    """A TrainState that gained a field since the checkpoint was written: ResumeError, not
+    orbax's tree dump."""
+    from typing import Any, NamedTuple
+
+    from imap_jax.checkpoint import ResumeError
+
+    class Before(NamedTuple):
+        a: Any
+        pref: Any = ()
+
+    class After(NamedTuple):
+        a: Any
+        pref: Any = ()
+        labelled: Any = ()
+
+    Checkpointer(tmp_path).save(1, Before(np.arange(3.0)))
+    np.testing.assert_array_equal(Checkpointer(tmp_path).restore(1, Before(np.zeros(3)))[0].a, np.arange(3.0))
+    with pytest.raises(ResumeError, match="another structure"):
+        Checkpointer(tmp_path).restore(1, After(np.zeros(3)))
