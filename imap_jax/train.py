@@ -236,8 +236,9 @@ class Trainer:
         """RM_WARMUP: `adv` while fewer than RM_WARMUP labelled pairs (`labelled`, []) have trained
         the reward model, the advantages of the env's own (sparse) reward `traj.reward` instead,
         A_tot for every actor's stream too; `-> (Advantages, ready [] float32)`. An untrained model's
-        rewards are a fixed random function of (o, a) that normalised advantages amplify into a
-        confident policy; with the rule judge and no wins every pair is a tie, so that can last."""
+        rewards are an arbitrary function of (o, a) (no labels move Q; only the V-step moves V) that
+        normalised advantages amplify into a confident policy; with the rule judge and no wins every
+        pair is a tie, so that can last (docs/trainer.md, "Before the first preference")."""
         ready = labelled >= self.config.rm_warmup
         sparse = self.advantages(critic_params, value_norm, traj, algorithms.EnvRewardSource().rewards((), traj))
         pick = lambda model, env: jnp.where(ready, model, env)  # noqa: E731
