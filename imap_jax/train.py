@@ -57,6 +57,7 @@ class Advantages(NamedTuple):
 
     raw_value: jax.Array   # [T, E] V(s_t) as the critic outputs it (normalised with VALUE_NORM)
     value: jax.Array       # [T, E] V(s_t) in reward units
+    next_value: jax.Array  # [T, E] V(s_{t+1}) in reward units
     adv_tot: jax.Array     # [T, E] A_tot: GAE of the global reward R_t
     adv_local: Any         # [T, E, N] A^loc_i: GAE of the local rewards r_i; None without them
     returns: jax.Array     # [T, E] A_tot + V(s_t), the critic's target
@@ -229,22 +230,24 @@ class Trainer:
                                                          traj.truncated, cfg.gamma, cfg.gae_lambda)
             checks = {"adv/prop42_gap": jnp.mean(jnp.abs(adv_gap)),
                       "rm/decomp_gap": jnp.mean(jnp.abs(reward_gap))}
-        return Advantages(raw_value, value, adv_tot, adv_local, returns, checks)
+        return Advantages(raw_value, value, next_value, adv_tot, adv_local, returns, checks)
 
-    def warmup_advantages(self, adv: Advantages, critic_params, value_norm: ppo.ValueNorm,
-                          traj: Transition, labelled: jax.Array):
+    def warmup_advantages(self, adv: Advantages, traj: Transition, labelled: jax.Array):
         """RM_WARMUP: `adv` while fewer than RM_WARMUP labelled pairs (`labelled`, []) have trained
         the reward model, the advantages of the env's own (sparse) reward `traj.reward` instead,
         A_tot for every actor's stream too; `-> (Advantages, ready [] float32)`. An untrained model's
         rewards are an arbitrary function of (o, a) (no labels move Q; only the V-step moves V) that
         normalised advantages amplify into a confident policy; with the rule judge and no wins every
         pair is a tie, so that can last (docs/trainer.md, "Before the first preference")."""
-        ready = labelled >= self.config.rm_warmup
-        sparse = self.advantages(critic_params, value_norm, traj, algorithms.EnvRewardSource().rewards((), traj))
+        cfg = self.config
+        ready = labelled >= cfg.rm_warmup
+        sparse_tot, _, sparse_returns = advantages.dual_advantages(   # the same critic values as `adv`
+            algorithms.EnvRewardSource().rewards((), traj), adv.value, adv.next_value, traj.terminated,
+            traj.truncated, cfg.gamma, cfg.gae_lambda, cfg.local_delta)
         pick = lambda model, env: jnp.where(ready, model, env)  # noqa: E731
-        local = None if adv.adv_local is None else pick(adv.adv_local, sparse.adv_tot[..., None])
-        adv = adv._replace(adv_tot=pick(adv.adv_tot, sparse.adv_tot), adv_local=local,
-                           returns=pick(adv.returns, sparse.returns))
+        local = None if adv.adv_local is None else pick(adv.adv_local, sparse_tot[..., None])
+        adv = adv._replace(adv_tot=pick(adv.adv_tot, sparse_tot), adv_local=local,
+                           returns=pick(adv.returns, sparse_returns))
         return adv, ready.astype(jnp.float32)
 
     def agent_advantages(self, adv: Advantages) -> jax.Array:
@@ -277,7 +280,7 @@ class Trainer:
         labelled, warmup_metrics = state.labelled, {}
         if cfg.rm_warmup:            # the pairs this iteration's reward-model steps were trained on count
             labelled = labelled + jnp.sum(valid).astype(jnp.float32)
-            adv, ready = self.warmup_advantages(adv, state.params.critic, state.value_norm, traj, labelled)
+            adv, ready = self.warmup_advantages(adv, traj, labelled)
             warmup_metrics = {"rm/labelled": labelled, "rm/ready": ready}
         raw_value, returns = adv.raw_value, adv.returns
         adv_agents = ppo.apply_advantage_norm(self.agent_advantages(adv), cfg.adv_norm)
