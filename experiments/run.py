@@ -18,6 +18,8 @@ reward; combat: win rate in %). After training, each seed's best policy (by thos
 IQM with 95% CI, the paper's numbers beside), `curves.png`, `boxes.png` and `marl_eval.json`
 (the layout of instadeepai/marl-eval, to compare with Mava and BenchMARL using its tools).
 Entries already in results.json are skipped, so a killed experiment continues where it stopped (`RESTART=true` starts over).
+Each row records `code`, the git commit that trained it (`+dirty` with uncommitted edits). Entries
+run in separate processes, each with its own OUT, go into one table with `python -m experiments.merge`.
 
 Budgets: `full` is the paper's (10M env steps, 5 seeds, Appendix C hyperparameters); `cpu` is the
 paper's setting at a CPU's budget (Appendix C sizes, epochs and episode lengths, 1M env steps,
@@ -33,6 +35,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -248,12 +251,35 @@ def paper_table(runs: Sequence[Dict[str, object]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def code_version() -> str:
+    """The code's git commit (short hash), `+dirty` when tracked files differ from it;
+    `unknown` outside a git checkout. Recorded in every results row (`code`)."""
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def write_results(path: Path, experiment: Experiment, opts, command: str, runs) -> None:
     results = {"experiment": f"{experiment.name} ({experiment.description})",
                "budget": {"name": opts["budget"], "seeds": opts["seeds"],
                           "eval_episodes": opts["eval_episodes"], "overrides": opts["overrides"]},
                "machine": machine(), "command": command,
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": runs}
+    write_results_file(path, results)
+
+
+def write_results_file(path: Path, results: Dict[str, object]) -> None:
+    """Write `results` to `path` atomically, then the report beside it (table.md with the
+    paper's numbers appended, curves.png, boxes.png, marl_eval.json)."""
+    runs = results["runs"]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1))
     tmp.replace(path)
@@ -289,6 +315,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     restart = opts.get("restart", "false").lower() in ("1", "true", "yes")
     runs = [] if restart or not results_path.exists() else json.loads(results_path.read_text())["runs"]
     command = "python -m experiments.run " + " ".join(argv)
+    code = code_version()   # the code that trains this invocation's entries
     from imap_jax.algorithms import VARIANTS
 
     for task in tasks:
@@ -310,6 +337,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   flush=True)
             cfg = [*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides]
             rows = train_entry(task, label, cfg, out / "runs" / f"{task}_{label}", opts["eval_episodes"])
+            for row in rows:
+                row["code"] = code
             runs = [r for r in runs if not (r["env"] == task and r["algo"] == label)] + rows
             finals = [r["final"] for r in rows]
             print(f"[{experiment.name}] {task} {label}: final {np.mean(finals):.2f} ± {np.std(finals):.2f} "

@@ -1,0 +1,132 @@
+"""Merge one experiment's results from several processes, machines or sessions into one file.
+
+    python -m experiments.merge DEST SRC [SRC ...]
+
+An experiment's entries can run in separate processes (`experiments.run ... ENVS=a ALGOS=x
+OUT=<dir_a>`, another with `OUT=<dir_b>`, ...), each writing its own `results.json`. This adds the
+runs of every SRC to DEST (created if missing) and rewrites DEST's report beside it (`table.md`
+with the paper's numbers, `curves.png`, `boxes.png`, `marl_eval.json`, as `experiments.run` does):
+
+- every file must hold the same experiment and budget (name, seeds, evaluation episodes, Config
+  overrides), else nothing is written and the difference is named;
+- a (task, entry) of a SRC replaces that (task, entry) in DEST, all its seeds (later SRC wins);
+- each run keeps where it came from: the `date`, `machine` and `command` of its file (a run that
+  already has them keeps its own), and its `code` (the commit `experiments.run` recorded);
+  DEST's top-level `date` and `machine` list the distinct values of its runs;
+- paths are not carried over: a run directory is written relative to its file's OUT
+  (`<OUT>/combat_cpu/runs/...`) and `OUT=` in a command becomes `OUT=<out>`.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+OUT_MARK = "<OUT>"
+PROVENANCE = ("date", "machine", "command")   # per-run copies of their file's top-level fields
+MATCH = ("name", "seeds", "eval_episodes", "overrides")   # budget fields every file must share
+
+
+class MergeError(ValueError):
+    """The files cannot be merged (a different experiment or budget, or not a results file)."""
+
+
+def _load(path: Path) -> Dict:
+    try:
+        results = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise MergeError(f"{path}: not a readable results.json ({err})") from err
+    if not isinstance(results, dict) or not isinstance(results.get("runs"), list):
+        raise MergeError(f"{path}: no 'runs' list, not a results.json written by experiments.run")
+    return results
+
+
+def scrub_command(command: str) -> str:
+    """`OUT=<any path>` -> `OUT=<out>` (a command names no machine's folders)."""
+    return re.sub(r"\bOUT=\S+", "OUT=<out>", command)
+
+
+def relative_run_dir(run_dir: str, results_path: Path) -> str:
+    """A run directory under the file's OUT (`OUT/<name>_<budget>/runs/x`) as `<OUT>/<name>_<budget>/runs/x`;
+    one given already that way is kept; any other becomes `<OUT>/.../<its last two parts>`."""
+    if run_dir.startswith(OUT_MARK):
+        return run_dir
+    out = Path(results_path).resolve().parent.parent
+    try:
+        return f"{OUT_MARK}/{Path(run_dir).resolve().relative_to(out).as_posix()}"
+    except ValueError:
+        return f"{OUT_MARK}/.../{'/'.join(Path(run_dir).parts[-2:])}"
+
+
+def _with_provenance(runs: Sequence[Dict], results: Dict, path: Path) -> List[Dict]:
+    out = []
+    for run in runs:
+        run = dict(run)
+        for key in PROVENANCE:
+            if key not in run and key in results:
+                run[key] = results[key]
+        if "command" in run:
+            run["command"] = scrub_command(run["command"])
+        if "run_dir" in run:
+            run["run_dir"] = relative_run_dir(str(run["run_dir"]), path)
+        out.append(run)
+    return out
+
+
+def _distinct(values) -> str:
+    return "; ".join(dict.fromkeys(str(v) for v in values if v))
+
+
+def merge(dest: Optional[Dict], dest_path: Path, sources: Sequence[Path]) -> Dict:
+    """`-> the merged results dict` (pure: reads the SRC files, writes nothing)."""
+    parts = [(Path(p), _load(p)) for p in sources]
+    if not parts:
+        raise MergeError("no SRC results.json given")
+    base = dest if dest is not None else parts[0][1]
+    for path, results in parts:
+        if results.get("experiment") != base.get("experiment"):
+            raise MergeError(f"{path}: experiment {results.get('experiment')!r}, not {base.get('experiment')!r}")
+        mine, theirs = results.get("budget", {}), base.get("budget", {})
+        for key in MATCH:
+            if mine.get(key) != theirs.get(key):
+                raise MergeError(f"{path}: budget {key} = {mine.get(key)!r}, not {theirs.get(key)!r} "
+                                 "(only runs of one budget go in one table)")
+    runs = _with_provenance(dest["runs"], dest, dest_path) if dest is not None else []
+    for path, results in parts:
+        new = _with_provenance(results["runs"], results, path)
+        replaced = {(r["env"], r["algo"]) for r in new}
+        runs = [r for r in runs if (r["env"], r["algo"]) not in replaced] + new
+    merged = {key: base[key] for key in ("experiment", "budget") if key in base}
+    merged["command"] = scrub_command(str(base.get("command", "")))
+    merged["machine"] = _distinct(r.get("machine") for r in runs)
+    merged["date"] = _distinct(r.get("date") for r in runs)
+    merged["runs"] = runs
+    return merged
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) < 2 or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv[:1] in (["-h"], ["--help"]) else 2
+    dest_path, sources = Path(argv[0]), [Path(p) for p in argv[1:]]
+    try:
+        dest = _load(dest_path) if dest_path.exists() else None
+        merged = merge(dest, dest_path, sources)
+    except MergeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    from experiments.run import write_results_file
+
+    dest_path.parent.mkdir(parents=True, exist_ok=True)
+    write_results_file(dest_path, merged)
+    tasks = sorted({(r["env"], r["algo"]) for r in merged["runs"]})
+    print(f"{dest_path}: {len(merged['runs'])} runs, {len(tasks)} (task, entry) pairs")
+    print((dest_path.parent / "table.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

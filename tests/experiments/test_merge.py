@@ -1,0 +1,76 @@
+"""experiments.merge: one table from results files written by separate `experiments.run` processes."""
+import json
+import pathlib
+import shutil
+import subprocess
+
+import pytest
+
+from experiments import merge, run
+
+OPTS = {"budget": "cpu", "seeds": 2, "eval_episodes": 2, "overrides": ["ACTOR=mlp"]}
+
+
+def _write(out, env, algos, finals, date, seeds=2, overrides=("ACTOR=mlp",)):
+    """A results.json as `experiments.run ... OUT=out` leaves it (absolute run dirs, OUT in the command)."""
+    folder = out / "combat_cpu"
+    folder.mkdir(parents=True)
+    runs = [{"env": env, "algo": algo, "seed": s, "final": finals[algo] + s, "steps": [1, 2],
+             "curve": [0.0, finals[algo] + s], "run_dir": str(folder / "runs" / f"{env}_{algo}"),
+             "code": "abc1234"}
+            for algo in algos for s in range(seeds)]
+    results = {"experiment": "combat (x)", "budget": dict(OPTS, seeds=seeds, overrides=list(overrides)),
+               "machine": "CPU x1", "command": f"python -m experiments.run combat ENVS={env} OUT={out}",
+               "date": date, "runs": runs}
+    path = folder / "results.json"
+    path.write_text(json.dumps(results))
+    return path
+
+
+def test_merge_adds_replaces_and_keeps_provenance_without_paths(tmp_path, capsys):
+    first = _write(tmp_path / "a", "protoss_5_vs_5", ("imap", "sparse_mappo"), {"imap": 10.0, "sparse_mappo": 0.0}, "day 1")
+    again = _write(tmp_path / "b", "protoss_5_vs_5", ("imap",), {"imap": 40.0}, "day 2")
+    other = _write(tmp_path / "c", "zerg_5_vs_5", ("imap",), {"imap": 20.0}, "day 2")
+    dest = tmp_path / "table" / "results.json"
+    assert merge.main([str(dest), str(first)]) == 0
+    assert merge.main([str(dest), str(again), str(other)]) == 0     # extends the existing DEST
+    merged = json.loads(dest.read_text())
+    pairs = {(r["env"], r["algo"]): [] for r in merged["runs"]}
+    for r in merged["runs"]:
+        pairs[(r["env"], r["algo"])].append(r["final"])
+    # protoss imap replaced by the later file (both seeds), sparse_mappo kept, zerg added
+    assert pairs == {("protoss_5_vs_5", "sparse_mappo"): [0.0, 1.0], ("protoss_5_vs_5", "imap"): [40.0, 41.0],
+                     ("zerg_5_vs_5", "imap"): [20.0, 21.0]}
+    by = {(r["env"], r["algo"]): r for r in merged["runs"]}
+    assert by[("protoss_5_vs_5", "sparse_mappo")]["date"] == "day 1"
+    assert by[("zerg_5_vs_5", "imap")]["date"] == "day 2" and merged["date"] == "day 1; day 2"
+    assert by[("zerg_5_vs_5", "imap")]["code"] == "abc1234"
+    text = dest.read_text()
+    assert str(tmp_path) not in text                              # no machine path survives
+    assert by[("zerg_5_vs_5", "imap")]["run_dir"] == "<OUT>/combat_cpu/runs/zerg_5_vs_5_imap"
+    assert by[("zerg_5_vs_5", "imap")]["command"].endswith("OUT=<out>")
+    table = (dest.parent / "table.md").read_text()
+    assert "40.5 ± 0.5" in table and "20.5 ± 0.5" in table        # the report is rewritten
+    assert "44.0 ± " in table                                     # the paper's protoss IMAP beside it
+    assert (dest.parent / "curves.png").exists() and (dest.parent / "marl_eval.json").exists()
+
+
+@pytest.mark.parametrize("change", [{"seeds": 3}, {"overrides": ("ACTOR=gru",)}])
+def test_merge_refuses_another_budget_and_writes_nothing(tmp_path, capsys, change):
+    first = _write(tmp_path / "a", "protoss_5_vs_5", ("imap",), {"imap": 1.0}, "d")
+    odd = _write(tmp_path / "b", "zerg_5_vs_5", ("imap",), {"imap": 1.0}, "d", **change)
+    dest = tmp_path / "table" / "results.json"
+    assert merge.main([str(dest), str(first), str(odd)]) == 2
+    assert "budget" in capsys.readouterr().err and not dest.exists()
+    assert merge.main([str(dest), str(tmp_path / "missing.json")]) == 2
+    assert "not a readable results.json" in capsys.readouterr().err
+
+
+def test_code_version_names_this_checkout():
+    root = pathlib.Path(run.__file__).resolve().parent.parent
+    if not (root / ".git").exists() or shutil.which("git") is None:
+        assert run.code_version() == "unknown"
+        return
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                          text=True, check=True).stdout.strip()
+    assert run.code_version() in (head, head + "+dirty")
