@@ -44,8 +44,9 @@ def _load(path: Path) -> Dict:
 
 
 def scrub_command(command: str) -> str:
-    """`OUT=<any path>` -> `OUT=<out>` (a command names no machine's folders)."""
-    return re.sub(r"\bOUT=\S+", "OUT=<out>", command)
+    """`OUT=<a path>` -> `OUT=<out>` (a command names no machine's folders); a placeholder
+    already there (`OUT=<...>`) is kept."""
+    return re.sub(r"\bOUT=(?!<)\S+", "OUT=<out>", command)
 
 
 def relative_run_dir(run_dir: str, results_path: Path) -> str:

@@ -66,6 +66,12 @@ def test_merge_refuses_another_budget_and_writes_nothing(tmp_path, capsys, chang
     assert "not a readable results.json" in capsys.readouterr().err
 
 
+def test_scrub_command_replaces_paths_and_keeps_placeholders():
+    assert merge.scrub_command("run combat OUT=/x/y SEEDS=3") == "run combat OUT=<out> SEEDS=3"
+    kept = "run combat OUT=<a folder outside the repo>"
+    assert merge.scrub_command(kept) == kept
+
+
 def test_code_version_names_this_checkout():
     root = pathlib.Path(run.__file__).resolve().parent.parent
     if not (root / ".git").exists() or shutil.which("git") is None:
