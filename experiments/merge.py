@@ -12,7 +12,7 @@ with the paper's numbers, `curves.png`, `boxes.png`, `marl_eval.json`, as `exper
 - a (task, entry) of a SRC replaces that (task, entry) in DEST, all its seeds (later SRC wins);
 - each run keeps where it came from: the `date`, `machine` and `command` of its file (a run that
   already has them keeps its own), and its `code` (the commit `experiments.run` recorded);
-  DEST's top-level `date` and `machine` list the distinct values of its runs;
+  DEST's top-level `date` (sorted) and `machine` list the distinct values of its runs;
 - paths are not carried over: a run directory is written relative to its file's OUT
   (`<OUT>/combat_cpu/runs/...`) and `OUT=` in a command becomes `OUT=<out>`.
 """
@@ -102,7 +102,7 @@ def merge(dest: Optional[Dict], dest_path: Path, sources: Sequence[Path]) -> Dic
     merged = {key: base[key] for key in ("experiment", "budget") if key in base}
     merged["command"] = scrub_command(str(base.get("command", "")))
     merged["machine"] = _distinct(r.get("machine") for r in runs)
-    merged["date"] = _distinct(r.get("date") for r in runs)
+    merged["date"] = _distinct(sorted(str(r["date"]) for r in runs if r.get("date")))
     merged["runs"] = runs
     return merged
 

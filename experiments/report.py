@@ -111,15 +111,35 @@ def _band(mean: np.ndarray, std: np.ndarray, rate: bool):
     return (np.clip(low, 0.0, 100.0), np.clip(high, 0.0, 100.0)) if rate else (low, high)
 
 
+def algo_colors(runs: Sequence[Run]) -> Dict[str, str]:
+    """`{algo: matplotlib colour}`, one per algorithm for every panel (a panel that lacks an
+    algorithm does not shift the others' colours)."""
+    return {algo: f"C{i % 10}" for i, algo in enumerate(_ordered(runs, "algo"))}
+
+
 def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") -> Path:
-    """Learning curves: mean over seeds with a +-std band, one panel per task."""
+    """Learning curves: mean over seeds with a +-std band, one panel per task, one legend above
+    them for every algorithm, each in the same colour in every panel (`curves_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = curves_figure(runs, ylabel)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def curves_figure(runs: Sequence[Run], ylabel: str = "episode return"):
+    """The matplotlib figure of `plot_curves` (not saved, not closed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     envs, algos = _ordered(runs, "env"), _ordered(runs, "algo")
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
+    colors = algo_colors(runs)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4 + 0.25 * (len(algos) > 4)),
+                             squeeze=False)
+    handles = {}
     for ax, env in zip(axes[0], envs):
         label = _axis_label(runs, env, ylabel)
         for algo in algos:
@@ -130,17 +150,19 @@ def plot_curves(runs: Sequence[Run], out: Path, ylabel: str = "episode return") 
             steps = np.asarray(curves[0]["steps"][:length], np.float64)
             ys = np.stack([np.asarray(r["curve"][:length], np.float64) for r in curves])
             mean, std = ys.mean(0), ys.std(0)
-            ax.plot(steps, mean, label=algo)
-            ax.fill_between(steps, *_band(mean, std, label == WIN_RATE_LABEL), alpha=0.2)
+            handles[algo], = ax.plot(steps, mean, label=algo, color=colors[algo])
+            ax.fill_between(steps, *_band(mean, std, label == WIN_RATE_LABEL), alpha=0.2, color=colors[algo])
         ax.set_title(env)
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    present = [a for a in algos if a in handles]
+    ncol = min(len(present), max(1, 3 * len(envs)))
+    fig.legend([handles[a] for a in present], present, loc="upper center", ncol=ncol, fontsize=8,
+               frameon=False)
+    rows = -(-len(present) // ncol) if present else 0
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.07 * rows))
+    return fig
 
 
 def plot_boxes(runs: Sequence[Run], out: Path, ylabel: str = "final score") -> Path:

@@ -29,7 +29,7 @@ def _write(out, env, algos, finals, date, seeds=2, overrides=("ACTOR=mlp",)):
 
 def test_merge_adds_replaces_and_keeps_provenance_without_paths(tmp_path, capsys):
     first = _write(tmp_path / "a", "protoss_5_vs_5", ("imap", "sparse_mappo"), {"imap": 10.0, "sparse_mappo": 0.0}, "day 1")
-    again = _write(tmp_path / "b", "protoss_5_vs_5", ("imap",), {"imap": 40.0}, "day 2")
+    again = _write(tmp_path / "b", "protoss_5_vs_5", ("imap",), {"imap": 40.0}, "day 3")
     other = _write(tmp_path / "c", "zerg_5_vs_5", ("imap",), {"imap": 20.0}, "day 2")
     dest = tmp_path / "table" / "results.json"
     assert merge.main([str(dest), str(first)]) == 0
@@ -43,7 +43,7 @@ def test_merge_adds_replaces_and_keeps_provenance_without_paths(tmp_path, capsys
                      ("zerg_5_vs_5", "imap"): [20.0, 21.0]}
     by = {(r["env"], r["algo"]): r for r in merged["runs"]}
     assert by[("protoss_5_vs_5", "sparse_mappo")]["date"] == "day 1"
-    assert by[("zerg_5_vs_5", "imap")]["date"] == "day 2" and merged["date"] == "day 1; day 2"
+    assert by[("zerg_5_vs_5", "imap")]["date"] == "day 2" and merged["date"] == "day 1; day 2; day 3"
     assert by[("zerg_5_vs_5", "imap")]["code"] == "abc1234"
     text = dest.read_text()
     assert str(tmp_path) not in text                              # no machine path survives

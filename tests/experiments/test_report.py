@@ -44,6 +44,25 @@ def test_write_report_makes_table_and_figures(tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
 
 
+def test_every_algorithm_keeps_its_colour_in_every_panel_and_the_legend_names_all():
+    import matplotlib.pyplot as plt
+
+    # a second task that lacks imap: sparse_mappo must keep its colour there
+    runs = _runs() + [dict(r, env="hopper_3x1", algo=a) for r in _runs() if r["algo"] == "sparse_mappo"
+                      for a in ("sparse_mappo", "sl_mappo")]
+    colors = report.algo_colors(runs)
+    assert len(set(colors.values())) == 3
+    fig = report.curves_figure(runs)
+    try:
+        by_panel = [{line.get_label(): line.get_color() for line in ax.lines} for ax in fig.axes]
+        assert by_panel[0] == {"imap": colors["imap"], "sparse_mappo": colors["sparse_mappo"]}
+        assert by_panel[1] == {"sparse_mappo": colors["sparse_mappo"], "sl_mappo": colors["sl_mappo"]}
+        legend = [t.get_text() for t in fig.legends[0].get_texts()]
+        assert legend == ["imap", "sparse_mappo", "sl_mappo"]
+    finally:
+        plt.close(fig)
+
+
 def test_load_rejects_incomplete_runs(tmp_path):
     path = tmp_path / "results.json"
     path.write_text(json.dumps({"runs": [{"env": "x", "algo": "y"}]}))
