@@ -18,7 +18,6 @@ with the paper's numbers, `curves.png`, `boxes.png`, `marl_eval.json`, as `exper
 """
 from __future__ import annotations
 
-import json
 import re
 import sys
 from pathlib import Path
@@ -34,9 +33,12 @@ class MergeError(ValueError):
 
 
 def _load(path: Path) -> Dict:
+    """`report.load` (every run has the fields the report needs), failures as MergeError."""
+    from experiments import report
+
     try:
-        results = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        results = report.load(path)
+    except (OSError, ValueError) as err:   # ValueError: bad JSON or a run lacking fields
         raise MergeError(f"{path}: not a readable results.json ({err})") from err
     if not isinstance(results, dict) or not isinstance(results.get("runs"), list):
         raise MergeError(f"{path}: no 'runs' list, not a results.json written by experiments.run")
@@ -94,11 +96,11 @@ def merge(dest: Optional[Dict], dest_path: Path, sources: Sequence[Path]) -> Dic
             if mine.get(key) != theirs.get(key):
                 raise MergeError(f"{path}: budget {key} = {mine.get(key)!r}, not {theirs.get(key)!r} "
                                  "(only runs of one budget go in one table)")
+    from experiments.run import replace_entries
+
     runs = _with_provenance(dest["runs"], dest, dest_path) if dest is not None else []
     for path, results in parts:
-        new = _with_provenance(results["runs"], results, path)
-        replaced = {(r["env"], r["algo"]) for r in new}
-        runs = [r for r in runs if (r["env"], r["algo"]) not in replaced] + new
+        runs = replace_entries(runs, _with_provenance(results["runs"], results, path))
     merged = {key: base[key] for key in ("experiment", "budget") if key in base}
     merged["command"] = scrub_command(str(base.get("command", "")))
     merged["machine"] = _distinct(r.get("machine") for r in runs)
@@ -123,8 +125,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     dest_path.parent.mkdir(parents=True, exist_ok=True)
     write_results_file(dest_path, merged)
-    tasks = sorted({(r["env"], r["algo"]) for r in merged["runs"]})
-    print(f"{dest_path}: {len(merged['runs'])} runs, {len(tasks)} (task, entry) pairs")
+    pairs = len({(r["env"], r["algo"]) for r in merged["runs"]})
+    print(f"{dest_path}: {len(merged['runs'])} runs, {pairs} (task, entry) pairs")
     print((dest_path.parent / "table.md").read_text())
     return 0
 

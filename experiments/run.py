@@ -251,6 +251,12 @@ def paper_table(runs: Sequence[Dict[str, object]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def replace_entries(runs: Sequence[Dict[str, object]], new: Sequence[Dict[str, object]]) -> List[Dict[str, object]]:
+    """`runs` without any (task, entry) that `new` holds (all its seeds), then `new`."""
+    replaced = {(r["env"], r["algo"]) for r in new}
+    return [r for r in runs if (r["env"], r["algo"]) not in replaced] + list(new)
+
+
 def code_version() -> str:
     """The code's git commit (short hash), `+dirty` when tracked files differ from it;
     `unknown` outside a git checkout. Recorded in every results row (`code`)."""
@@ -339,7 +345,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             rows = train_entry(task, label, cfg, out / "runs" / f"{task}_{label}", opts["eval_episodes"])
             for row in rows:
                 row["code"] = code
-            runs = [r for r in runs if not (r["env"] == task and r["algo"] == label)] + rows
+            runs = replace_entries(runs, rows)
             finals = [r["final"] for r in rows]
             print(f"[{experiment.name}] {task} {label}: final {np.mean(finals):.2f} ± {np.std(finals):.2f} "
                   f"({rows[0]['wall_s']} s, {rows[0]['env_steps_per_s']} env steps/s)", flush=True)
