@@ -85,6 +85,10 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("judges", FIVE_VS_FIVE,
                (("imap_rule", ("ALGO=imap", "JUDGE=rule")), IMAP_FEATURES, IMAP_LLM),
                "Preference judges on the 5v5 scenarios: rule vs features vs llm (win rate %)"),
+    # issue 26's decisive questions, one command each (experiments/results/<name>_cpu/README.md)
+    Experiment("pref_gamma", MAMUJOCO_TASKS,
+               (IMAP, ("imap_pref_gamma1", IMAP[1] + ("PREF_GAMMA=1",))),
+               "Q1: the BT logit's discount, gamma^t (the paper) vs a plain sum (PREF_GAMMA=1)"),
 )}
 
 # Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds;
