@@ -54,11 +54,9 @@ FIVE_VS_FIVE = tuple(s for s in COMBAT_SCENARIOS if s.endswith("_5_vs_5"))
 LLM_URL_VAR = "LLM_URL"
 
 Entry = Tuple[str, Tuple[str, ...]]   # (label, Config overrides)
-BASELINES: Tuple[Entry, ...] = (
-    ("sparse_mappo", ("ALGO=sparse_mappo",)),
-    ("online_ipl", ("ALGO=online_ipl",)),
-    ("sl_mappo", ("ALGO=sl_mappo",)),
-)
+SPARSE_MAPPO = ("sparse_mappo", ("ALGO=sparse_mappo",))
+ONLINE_IPL = ("online_ipl", ("ALGO=online_ipl",))
+BASELINES: Tuple[Entry, ...] = (SPARSE_MAPPO, ONLINE_IPL, ("sl_mappo", ("ALGO=sl_mappo",)))
 IMAP = ("imap", ("ALGO=imap", "JUDGE=rule"))
 IMAP_LLM = ("imap_llm", ("ALGO=imap", "JUDGE=llm"))
 IMAP_FEATURES = ("imap_features", ("ALGO=imap", "JUDGE=features"))
@@ -89,6 +87,23 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("pref_gamma", MAMUJOCO_TASKS,
                (IMAP, ("imap_pref_gamma1", IMAP[1] + ("PREF_GAMMA=1",))),
                "Q1: the BT logit's discount, gamma^t (the paper) vs a plain sum (PREF_GAMMA=1)"),
+    Experiment("ties", ("protoss_5_vs_5", "terran_5_vs_5", "terran_10_vs_10"),
+               (IMAP, ("imap_ties_half", IMAP[1] + ("TIES=half",)), ONLINE_IPL,
+                ("online_ipl_ties_half", ONLINE_IPL[1] + ("TIES=half",))),
+               "Q2: rule-judge ties dropped (TIES=drop) vs labelled 1/2 (TIES=half, the paper's >=)"),
+    Experiment("awbc_beta", ("hopper_3x1", "halfcheetah_2x3"),
+               (ONLINE_IPL, ("online_ipl_beta0.2", ONLINE_IPL[1] + ("AWBC_BETA=0.2",)),
+                ("online_ipl_beta0.02", ONLINE_IPL[1] + ("AWBC_BETA=0.02",)),
+                ("online_ipl_norm", ONLINE_IPL[1] + ("AWBC_NORM=true", "AWBC_BETA=1"))),
+               "Q3: Online-IPL's AWBC temperature: BETA (the paper), 0.2, 0.02, batch-normalised"),
+    Experiment("local_adv", ("halfcheetah_2x3",),
+               (IMAP, ("imap_delta_paper", IMAP[1] + ("LOCAL_DELTA=paper",)),
+                ("imap_per_agent", IMAP[1] + ("ADV_NORM=per_agent",)), IMAP_GA),
+               "Q4: IMAP's local streams (exact / paper delta, per-agent normalisation) vs IMAP-GA"),
+    Experiment("sparse_fall", ("halfcheetah_2x3",),
+               (SPARSE_MAPPO, ("sparse_mappo_stagger", SPARSE_MAPPO[1] + ("STAGGER=true",)),
+                ("sparse_mappo_adv_norm_none", SPARSE_MAPPO[1] + ("ADV_NORM=none",))),
+               "Q5: why SparseMAPPO ends below its initial policy on halfcheetah"),
 )}
 
 # Budgets per env family. full = the paper (Appendix C defaults from Config, 10M steps, 5 seeds;

@@ -8,7 +8,9 @@ with `Q_tot`, `V_tot` the IPL value functions learned online (the `implicit_ipl`
 `RewardOut.q_minus_v` the trainer puts in `PPOBatch.q_minus_v`) and `D` the current rollout
 batch. `beta` is the config's `BETA`, the same temperature as IPL's Extreme-V step, whose
 minimiser `V_tot = beta log E_a exp(Q_tot / beta)` makes `pi ∝ mu exp((Q_tot - V_tot) / beta)` the
-policy this loss fits. As in IQL / OMIGA the weight is clipped above (`MAX_WEIGHT`), computed as
+policy this loss fits. Not in the paper: `AWBC_BETA` gives the weights a temperature of their
+own (None = BETA), and `AWBC_NORM=true` divides `Q_tot - V_tot` by its std over the rollout
+batch first, so the temperature is in units of the batch's spread. As in IQL / OMIGA the weight is clipped above (`MAX_WEIGHT`), computed as
 `exp(min(z, log MAX_WEIGHT))` so it never overflows, and carries no gradient.
 
 Minimised (same shape conventions as `ppo.ppo_actor_loss`):
@@ -26,6 +28,18 @@ import jax
 import jax.numpy as jnp
 
 MAX_WEIGHT = 100.0  # IQL / OMIGA-style clip of the exponentiated advantage
+NORM_EPS = 1e-8
+
+
+def temperature(config) -> float:
+    """AWBC_BETA, or BETA (the Extreme-V temperature; the paper's one beta) when it is None."""
+    return config.beta if config.awbc_beta is None else config.awbc_beta
+
+
+def normalize_q_minus_v(q_minus_v: jax.Array) -> jax.Array:
+    """AWBC_NORM: `Q_tot - V_tot` over the batch's std (`[T, E] -> [T, E]`, mean kept), so the
+    temperature is in units of the batch's spread instead of the implicit reward's scale."""
+    return q_minus_v / (jnp.std(q_minus_v) + NORM_EPS)
 
 
 def awbc_weights(q_minus_v: jax.Array, beta: float, max_weight: float = MAX_WEIGHT) -> jax.Array:
@@ -37,13 +51,14 @@ def awbc_weights(q_minus_v: jax.Array, beta: float, max_weight: float = MAX_WEIG
 def awbc_actor_loss(log_prob, entropy, batch, config):
     """Weighted behaviour cloning of every agent's own action. `log_prob, entropy [B, N]`,
     `batch.q_minus_v [B]`; returns `(loss, metrics)`."""
-    weight = awbc_weights(batch.q_minus_v, config.beta)
+    beta = temperature(config)
+    weight = awbc_weights(batch.q_minus_v, beta)
     per_agent = weight[:, None] * log_prob + config.ent_coef * entropy
     loss = -jnp.mean(jnp.sum(per_agent, axis=-1))
     metrics = {
         "ppo/actor_loss": loss,
         "ppo/entropy": jnp.mean(entropy),
         "awbc/weight_mean": jnp.mean(weight),
-        "awbc/clip_frac": jnp.mean((batch.q_minus_v / config.beta >= math.log(MAX_WEIGHT)).astype(jnp.float32)),
+        "awbc/clip_frac": jnp.mean((batch.q_minus_v / beta >= math.log(MAX_WEIGHT)).astype(jnp.float32)),
     }
     return loss, metrics

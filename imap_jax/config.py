@@ -89,6 +89,8 @@ class Config:
     #                             on this many labelled pairs (per seed); 0 = off, Algorithm 1 as written
     #                             (not in the paper; docs/trainer.md, "Before the first preference")
     beta: float = 2.0
+    awbc_beta: Optional[float] = None  # Online-IPL's AWBC weight temperature; None = BETA (the paper's one beta)
+    awbc_norm: bool = False     # Online-IPL: Q_tot - V_tot over its rollout-batch std before the temperature
     chi2_coef: float = 0.5
     local_chi2_coef: float = 0.0
     ev_clip: float = 7.0
@@ -213,6 +215,11 @@ class Config:
         except (TypeError, ValueError) as err:
             keys = " ".join(f"ENV_{k.upper()}={v}" for k, v in self.env_options)
             raise ConfigError(f"{keys} cannot be used with ENV={self.env}: {err}.") from None
+        awbc_set = self.awbc_beta is not None or self.awbc_norm
+        need(not awbc_set or algorithms.VARIANTS[self.algo].policy_loss == "awbc",
+             f"AWBC_BETA / AWBC_NORM set the advantage-weighted BC of Online-IPL; ALGO={self.algo} has no "
+             f"such loss (use ALGO=online_ipl, or leave them unset).")
+        need(self.awbc_beta is None or self.awbc_beta > 0, f"AWBC_BETA={self.awbc_beta} must be positive.")
         need(self.pref_new in ("recent", "fresh"), f"PREF_NEW={self.pref_new} is unknown; choose recent or fresh.")
         need(self.adv_norm in ADV_NORM_MODES,
              f"ADV_NORM={self.adv_norm} is unknown; choose {', '.join(ADV_NORM_MODES)}.")

@@ -404,6 +404,12 @@ class Policy:
         """One env's agents: `-> (log_prob [N], entropy [N])`."""
         return self._log_prob_entropy_of(self._dist(params, obs, avail), action)
 
+    def gaussian_params(self, params, obs):
+        """Feed-forward continuous policy, one env: `obs [N, O] -> (mean [N, A], log_std [N, A])`."""
+        if self.discrete:
+            raise TypeError("gaussian_params needs a continuous policy.")
+        return self._dist(params, obs, None)
+
     # -- with the hidden state (any policy) ---------------------------------------------------
     def sample_step(self, params, carry, obs, avail, first, key):
         """One env: `carry [N, H] | (), obs [N, O], avail [N, K], first []

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from imap_jax import advantages, algorithms, networks, ppo, preferences
+from imap_jax import advantages, algorithms, awbc, networks, ppo, preferences
 from imap_jax.config import Config, ConfigError
 from imap_jax.judges import registry
 from imap_jax.rollout import (
@@ -283,7 +283,8 @@ class Trainer:
             adv, ready = self.warmup_advantages(adv, traj, labelled)
             warmup_metrics = {"rm/labelled": labelled, "rm/ready": ready}
         raw_value, returns = adv.raw_value, adv.returns
-        adv_agents = ppo.apply_advantage_norm(self.agent_advantages(adv), cfg.adv_norm)
+        raw_agents = self.agent_advantages(adv)
+        adv_agents = ppo.apply_advantage_norm(raw_agents, cfg.adv_norm)
         vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
         target = ppo.normalize(vn, returns)
         if not cfg.value_norm:
@@ -302,7 +303,10 @@ class Trainer:
             batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         key, key_ppo = jax.random.split(state.key)
         params, opt, ppo_metrics = self.ppo_update(state.params, state.opt, batch, key_ppo)
-        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics, **pref_metrics, **warmup_metrics)
+        metrics = dict(self._episode_metrics(traj), **rm_metrics, **ppo_metrics, **pref_metrics, **warmup_metrics,
+                       **self._policy_metrics(state.params.actor, traj))
+        metrics["adv/raw_std"] = jnp.std(raw_agents)   # before ADV_NORM
+        metrics["critic/return_mean"] = jnp.mean(returns)
         metrics["train/reward_mean"] = jnp.mean(rewards.global_reward)
         metrics["train/reward_std"] = jnp.std(rewards.global_reward)
         if rewards.weights is not None:
@@ -314,11 +318,34 @@ class Trainer:
         return new_state, metrics
 
     def _q_minus_v(self, rewards) -> jax.Array:
-        """`[T, E]` Q_tot - V_tot for the policy losses that read it (Online-IPL's AWBC); zeros
-        otherwise, so that XLA drops the V_tot pass over the rollout that nothing else needs."""
+        """`[T, E]` Q_tot - V_tot for the policy losses that read it (Online-IPL's AWBC), over the
+        batch's std with AWBC_NORM; zeros otherwise, so that XLA drops the V_tot pass over the
+        rollout that nothing else needs."""
         if self.variant.policy_loss in ppo.READS_Q_MINUS_V:
+            if self.config.awbc_norm:
+                return awbc.normalize_q_minus_v(rewards.q_minus_v)
             return rewards.q_minus_v
         return jnp.zeros_like(rewards.global_reward)
+
+    def _policy_metrics(self, actor_params, traj: Transition) -> Dict[str, jax.Array]:
+        """Continuous actions on an env with control ranges (`env.action_low / action_high [N, A]`,
+        which the env clips to): the rollout's sampled actions' mean |a| (`policy/action_abs`) and
+        fraction of entries outside the range (`policy/action_sat`); for feed-forward actors also
+        the deterministic action's (the Gaussian mean's, what evaluation plays) fraction outside
+        (`policy/mean_sat`) and the mean std (`policy/std`). `{}` otherwise."""
+        low = getattr(self.env, "action_low", None)
+        if self.policy.discrete or low is None:
+            return {}
+        high, mask = self.env.action_high, self.policy.action_mask     # [N, A] each
+        owned = jnp.sum(mask) * traj.action.shape[0] * traj.action.shape[1]
+        outside = lambda a: jnp.sum(((a < low) | (a > high)) & mask) / owned  # noqa: E731
+        out = {"policy/action_abs": jnp.sum(jnp.abs(traj.action) * mask) / owned,
+               "policy/action_sat": outside(traj.action)}
+        if not self.policy.recurrent:
+            mean, log_std = jax.vmap(jax.vmap(lambda o: self.policy.gaussian_params(actor_params, o)))(traj.obs)
+            out["policy/mean_sat"] = outside(mean)
+            out["policy/std"] = jnp.sum(jnp.exp(log_std) * mask) / owned
+        return out
 
     def _episode_metrics(self, traj: Transition) -> Dict[str, jax.Array]:
         done = traj.done.astype(jnp.float32)

@@ -131,6 +131,12 @@ class MaMuJoCoEnv:
         self._act_index = np.asarray([i * self.action_size + j for i, j in owners], np.int32)
         self._ctrl_low = jnp.asarray(self.model.actuator_ctrlrange[:, 0], jnp.float32)
         self._ctrl_high = jnp.asarray(self.model.actuator_ctrlrange[:, 1], jnp.float32)
+        # [N, action_size] control range of every agent's action entries (padding unbounded): the
+        # env clips actions to it (training diagnostics read it: `policy/action_sat`)
+        self.action_low = np.full((self.num_agents, self.action_size), -np.inf, np.float32)
+        self.action_high = np.full((self.num_agents, self.action_size), np.inf, np.float32)
+        for act, (i, j) in enumerate(owners):
+            self.action_low[i, j], self.action_high[i, j] = self.model.actuator_ctrlrange[act]
 
         sizes = jax.eval_shape(lambda d: task.blocks(self.mjx_model, d), self._data0)
         offsets, start = {}, 0

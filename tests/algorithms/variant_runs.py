@@ -97,6 +97,10 @@ def check_variant_run(name, trainer, state0, state, metrics):
         assert metrics["adv/prop42_gap"].max() < 1e-3, f"{name}: {metrics['adv/prop42_gap']}"
     if trainer.variant.reward_source == "learned_bt":  # SL-MAPPO: the ensemble's bounded reward
         assert (np.abs(metrics["train/reward_mean"]) < 1.0).all(), name
+    if not trainer.policy.discrete:                    # the action diagnostics, fractions of entries
+        for key in ("policy/action_sat", "policy/mean_sat"):
+            assert ((0.0 <= metrics[key]) & (metrics[key] <= 1.0)).all(), f"{name}: {key}"
+        assert (metrics["policy/std"] > 0).all() and (metrics["adv/raw_std"] >= 0).all(), name
     if trainer.variant.policy_loss == "awbc":          # AWBC reads the IPL Q_tot - V_tot, not zeros
         assert "awbc/weight_mean" in metrics and "ppo/clip_frac" not in metrics, name
         assert not np.allclose(metrics["awbc/weight_mean"], 1.0), name

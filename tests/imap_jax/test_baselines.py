@@ -142,7 +142,7 @@ def test_bt_model_ranks_held_out_synthetic_pairs(bt_model):
 
 def test_awbc_loss_by_hand_with_clipping():
     beta = 2.0
-    config = SimpleNamespace(beta=beta, ent_coef=0.1)
+    config = SimpleNamespace(beta=beta, awbc_beta=None, ent_coef=0.1)
     log_prob = jnp.array([[-1.0, -2.0], [-0.5, -0.5], [-3.0, -1.0]])      # [B=3, N=2]
     entropy = jnp.array([[1.0, 1.0], [2.0, 0.0], [0.5, 0.5]])
     q_minus_v = jnp.array([0.0, beta * math.log(2.0), 20.0 * beta])        # weights 1, 2, 100 (clipped)
@@ -158,6 +158,34 @@ def test_awbc_loss_by_hand_with_clipping():
     np.testing.assert_allclose(grad_lp, -np.repeat(w[:, None], 2, axis=1) / 3, rtol=1e-5)
     np.testing.assert_allclose(grad_qv, 0.0)            # the weight carries no gradient
     assert np.isfinite(awbc.awbc_weights(jnp.array([1e6]), beta)).all()
+
+
+def test_awbc_own_temperature_and_batch_normalisation():
+    """AWBC_BETA replaces BETA in the weights (BETA, the Extreme-V temperature, untouched);
+    AWBC_NORM divides Q_tot - V_tot by its batch std, so the weights no longer depend on the
+    implicit reward's scale."""
+    log_prob = jnp.array([[-1.0], [-2.0], [-0.5]])
+    entropy = jnp.zeros((3, 1))
+    q_minus_v = jnp.array([0.01, -0.02, 0.03])
+    own = SimpleNamespace(beta=2.0, awbc_beta=0.01, ent_coef=0.0)
+    _, metrics = awbc.awbc_actor_loss(log_prob, entropy, SimpleNamespace(q_minus_v=q_minus_v), own)
+    np.testing.assert_allclose(metrics["awbc/weight_mean"], np.mean(np.exp(np.array([1.0, -2.0, 3.0]))), rtol=1e-5)
+    assert awbc.temperature(SimpleNamespace(beta=2.0, awbc_beta=None)) == 2.0
+    normed = awbc.normalize_q_minus_v(q_minus_v)
+    np.testing.assert_allclose(np.std(normed), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(awbc.normalize_q_minus_v(1000.0 * q_minus_v), normed, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(normed) * np.std(q_minus_v), q_minus_v, rtol=1e-5)  # mean kept
+
+
+def test_awbc_keys_are_checked_before_compiling():
+    with pytest.raises(ConfigError, match="AWBC_BETA / AWBC_NORM"):
+        parse_overrides(["ENV=toy_continuous", "ALGO=imap", "AWBC_BETA=0.2"])
+    with pytest.raises(ConfigError, match="AWBC_BETA / AWBC_NORM"):
+        parse_overrides(["ENV=toy_continuous", "ALGO=sparse_mappo", "AWBC_NORM=true"])
+    with pytest.raises(ConfigError, match="AWBC_BETA=-1.0 must be positive"):
+        parse_overrides(["ENV=toy_continuous", "ALGO=online_ipl", "AWBC_BETA=-1"])
+    cfg = parse_overrides(["ENV=toy_continuous", "ALGO=online_ipl", "AWBC_BETA=0.2", "AWBC_NORM=true"])
+    assert (cfg.awbc_beta, cfg.awbc_norm, cfg.beta) == (0.2, True, 2.0)
 
 
 # -- the paper's literal local delta, a few jitted iterations ------------------------------------------
