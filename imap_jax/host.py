@@ -156,7 +156,7 @@ def _rewrite_rows(path: Path, rows: List[Dict[str, Any]]) -> None:
 
 # metrics also written per seed (`<name>_per_seed`), where present: a seed that collapses while the
 # others learn shows in its own return, policy entropy and labelled-pair count
-PER_SEED_KEYS = (RETURN_KEY, "ppo/entropy", "rm/valid_pairs", "rm/ready")
+PER_SEED_KEYS = (RETURN_KEY, "ppo/entropy", "rm/valid_pairs", "rm/ready", "policy/mean_sat", "awbc/weight_mean")
 
 
 def _row(metrics: Dict[str, np.ndarray], j: int, it: int, steps_per_iter: int, time_s: float):
