@@ -4,7 +4,8 @@
     env = envs.make("halfcheetah_2x3", physics="faithful", reward="sparse")
     envs.names()   # every valid name
 
-Families register here by name prefix; each family module provides `NAMES`, `ALIASES` and
+Families register here by name prefix; each family module provides `NAMES`, `ALIASES`,
+`OPTIONS` (the overrides it takes, `envs.core.Option`), `check_options(name, **overrides)` and
 `make(name, **overrides)`. Imports are lazy so that using one family does not import the other.
 """
 from __future__ import annotations
@@ -66,9 +67,8 @@ def make(name: str, **overrides):
 
 
 def check_options(name: str, **overrides) -> None:
-    """Check `overrides` for `name` before anything is built, where the family can (each family
-    module may define `check_options(name, **overrides)`); raises TypeError or ValueError."""
+    """Check every override's name and value for `name` before anything is built, against its
+    family's `OPTIONS`: raises `envs.core.UnknownOptionError` (a TypeError) for an option the
+    family does not have, `envs.core.OptionError` (a ValueError) for a value it cannot take."""
     canonical = resolve(name)
-    check = getattr(importlib.import_module(family_of(canonical)), "check_options", None)
-    if check is not None:
-        check(canonical, **overrides)
+    importlib.import_module(family_of(canonical)).check_options(canonical, **overrides)

@@ -27,13 +27,21 @@ Tasks may add their own metrics (e.g. `won`, `nan_reset`).
 
 `features` `[env.num_features]` are interpretable per-episode features (for preference judges),
 valid at the step that ends an episode; `env.feature_names` names each entry.
+
+Options: each family lists the keyword overrides `envs.make(name, **options)` takes as `Option`s
+(`OPTIONS` in its module); `envs.check_options` runs `check_overrides` on them before anything is
+built, and an `OptionError` names the option and what it must be.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Protocol, Sequence, Tuple
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Protocol, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -143,3 +151,79 @@ def unknown_name(kind: str, name: str, valid: Sequence[str]) -> UnknownNameError
     return UnknownNameError(
         f"unknown {kind} {name!r}; valid {kind}s are: {', '.join(sorted(valid))}"
     )
+
+
+# -- options: the keyword overrides of `envs.make(name, **options)`, checked before anything is built
+
+class OptionError(ValueError):
+    """An option of `envs.make` that the task cannot take: `key` names it, `value` is what was
+    given, `problem` says what it must be; the message is `key=value problem`."""
+
+    def __init__(self, key: str, value: Any, problem: str):
+        self.key, self.value, self.problem = key, value, problem
+        super().__init__(f"{key}={value!r} {problem}")
+
+
+class UnknownOptionError(OptionError, TypeError):
+    """An option the task does not have (a TypeError too, as an unexpected keyword argument is);
+    `valid` lists the options it has."""
+
+    def __init__(self, key: str, value: Any, task: str, valid: Sequence[str]):
+        self.valid = tuple(valid)
+        super().__init__(key, value, f"is not an option of {task}; its options are: {', '.join(self.valid)}")
+
+
+class OptionChoiceError(OptionError, UnknownNameError):
+    """A named choice (a backend, a reward mode) that is not one of `choices`."""
+
+    def __init__(self, key: str, value: Any, choices: Sequence[str]):
+        self.choices = tuple(choices)
+        super().__init__(key, value, f"is unknown; choose one of {', '.join(self.choices)}")
+
+
+@dataclass(frozen=True)
+class Option:
+    """The values one option takes: `kind` is "whole" (an integer, or an integral float such as
+    1e3), "number", "flag" (a bool) or "choice" (one of `choices`); `low` / `high` bound numbers
+    (inclusive); `none`: None is allowed (the task's own default)."""
+
+    kind: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    choices: Tuple[str, ...] = ()
+    none: bool = False
+
+    def check(self, key: str, value: Any) -> None:
+        """Raise OptionError (OptionChoiceError for a choice) unless `value` is one of these values."""
+        if value is None and self.none:
+            return
+        if self.kind == "choice":
+            if not isinstance(value, str) or value not in self.choices:
+                raise OptionChoiceError(key, value, self.choices)
+            return
+        if self.kind == "flag":
+            if not isinstance(value, (bool, np.bool_)):
+                raise OptionError(key, value, "must be true or false")
+            return
+        is_number = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+        whole = self.kind == "whole"
+        ok = is_number and math.isfinite(value) and (not whole or float(value).is_integer())
+        ok = ok and (self.low is None or value >= self.low) and (self.high is None or value <= self.high)
+        if not ok:
+            raise OptionError(key, value, f"must be {'a whole number' if whole else 'a number'}{self._range()}")
+
+    def _range(self) -> str:
+        if self.low is not None and self.high is not None:
+            return f" in [{self.low:g}, {self.high:g}]"
+        if self.low is not None:
+            return f" >= {self.low:g}"
+        return f" <= {self.high:g}" if self.high is not None else ""
+
+
+def check_overrides(task: str, overrides: Dict[str, Any], options: Dict[str, Option]) -> None:
+    """Check every override of `envs.make(task, **overrides)` against the family's `options`
+    (name -> Option): an unknown name raises UnknownOptionError, a bad value OptionError."""
+    for key, value in overrides.items():
+        if key not in options:
+            raise UnknownOptionError(key, value, task, tuple(options))
+        options[key].check(key, value)

@@ -16,12 +16,12 @@ path is exercised. `num_agents` (default 2) may be 1 (e.g. to compare advantage 
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Dict, Tuple
 
 import jax
 import jax.numpy as jnp
 
-from envs.core import EnvState, agent_ids, unknown_name, update_episode_metrics
+from envs.core import EnvState, Option, agent_ids, check_overrides, unknown_name, update_episode_metrics
 
 NAMES: Tuple[str, ...] = ("toy_continuous", "toy_discrete")
 ALIASES = {}
@@ -141,6 +141,20 @@ class ToyEnv:
         )
 
 
+# the options of `make` (envs.core.Option)
+OPTIONS: Dict[str, Option] = {
+    "reward": Option("choice", choices=("dense", "sparse")),
+    "episode_length": Option("whole", low=1),
+    "num_agents": Option("whole", low=1),
+}
+
+
+def check_options(name: str, **overrides) -> None:
+    """Check every override against `OPTIONS` without building anything (envs.core.OptionError)."""
+    check_overrides(name, overrides, OPTIONS)
+
+
 def make(name: str, **overrides) -> ToyEnv:
     """Build a toy task; overrides: `reward` ('dense' | 'sparse'), `episode_length`, `num_agents`."""
+    check_options(name, **overrides)
     return ToyEnv(name, **overrides)

@@ -1,5 +1,6 @@
 """One frozen, validated run configuration; `KEY=value` overrides from the command line (the
-one `KEY=value` parser, `key_value`, serves every command: train, sweep, eval, experiments).
+one `KEY=value` parser, `key_value`, serves every command: train, sweep, eval, experiments; it and
+`ConfigError` live in the bottom module `imap_jax.keys` and are re-exported here).
 
     cfg = parse_overrides(["ENV=halfcheetah", "ALGO=imap", "SEEDS=5"])   # -> Config
     cfg.num_iterations, cfg.batch_size, cfg.num_minibatches               # derived, computed once
@@ -19,9 +20,12 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import envs
+from envs.core import OptionError, UnknownOptionError
+# ConfigError and the KEY=value parser live in the bottom module imap_jax.keys; imported from here too
+from imap_jax.keys import ConfigError, key_value, split_keys  # noqa: F401
 
 COMBAT_FAMILY = "envs.combat"
 ENV_PREFIX = "env_"
@@ -36,10 +40,6 @@ FAMILY_DEFAULTS: Dict[str, Dict[str, Any]] = {
 # ADV_NORM was a boolean; old configs (true/false) still load
 ADV_NORM_ALIASES = {"true": "joint", "false": "none", "1": "joint", "0": "none"}
 ADV_NORM_MODES = ("joint", "per_agent", "none")
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot run; the message says what to change."""
 
 
 @dataclass(frozen=True)
@@ -210,11 +210,7 @@ class Config:
         need(self.local_delta in ("exact", "paper"),
              f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
         need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
-        try:
-            envs.check_options(self.env, **self.env_kwargs)
-        except (TypeError, ValueError) as err:
-            keys = " ".join(f"ENV_{k.upper()}={v}" for k, v in self.env_options)
-            raise ConfigError(f"{keys} cannot be used with ENV={self.env}: {err}.") from None
+        self._check_env_options()
         awbc_set = self.awbc_beta is not None or self.awbc_norm
         need(not awbc_set or algorithms.VARIANTS[self.algo].policy_loss == "awbc",
              f"AWBC_BETA / AWBC_NORM set the advantage-weighted BC of Online-IPL; ALGO={self.algo} has no "
@@ -233,6 +229,27 @@ class Config:
         for size_key in ("buffer_episodes", "tape_len"):
             value = getattr(self, size_key)
             need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")
+
+    def _check_env_options(self) -> None:
+        """Every `ENV_*` key against the env family's options (`envs.check_options`: names, types,
+        ranges), here, before a run folder exists or anything is built; one sentence naming the key."""
+        from imap_jax import algorithms
+
+        if "reward" in self.env_kwargs:   # train.Trainer builds the env with the reward ALGO needs
+            raise ConfigError(f"ENV_REWARD={_shown(self.env_kwargs['reward'])} cannot be set: ALGO={self.algo} "
+                              f"trains on the env's {algorithms.VARIANTS[self.algo].env_reward} reward "
+                              f"(ALGO=dense_mappo on the dense one); drop ENV_REWARD.")
+        try:
+            envs.check_options(self.env, **self.env_kwargs)
+        except UnknownOptionError as err:
+            valid = ", ".join(f"ENV_{k.upper()}" for k in err.valid if k != "reward")
+            raise ConfigError(f"ENV={self.env}: ENV_{err.key.upper()} is not one of its options; "
+                              f"its options are {valid}.") from None
+        except OptionError as err:
+            raise ConfigError(f"ENV={self.env}: ENV_{err.key.upper()}={_shown(err.value)} {err.problem}.") from None
+        except (TypeError, ValueError) as err:   # a family check that names no option
+            keys = " ".join(f"ENV_{k.upper()}={_shown(v)}" for k, v in self.env_options)
+            raise ConfigError(f"{keys} cannot be used with ENV={self.env}: {err}.") from None
 
     def _fill_llm_settings(self, set_) -> None:
         """JUDGE=llm: each LLM_* key left at None takes `$LLM_*`, else the judge's default
@@ -318,6 +335,11 @@ def _convert(text: str, default: Any, name: str) -> Any:
     return text.strip()
 
 
+def _shown(value: Any) -> str:
+    """An ENV_* value as it is written on the command line (`true`, `abc`, `8`)."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def _env_value(text: str) -> Any:
     """ENV_* values: numbers and booleans parsed, everything else a string."""
     lowered = text.lower()
@@ -329,29 +351,6 @@ def _env_value(text: str) -> Any:
         except ValueError:
             pass
     return text
-
-
-def key_value(arg: str) -> Tuple[str, str]:
-    """The one `KEY=value` parser of every command line: `"Lr = 3e-4"` -> `("lr", "3e-4")` (key
-    lower-cased, both stripped). Raises ConfigError for an argument without `=`."""
-    if "=" not in arg:
-        raise ConfigError(f"argument {arg!r} is not KEY=value; write e.g. ENV=halfcheetah.")
-    key, value = arg.split("=", 1)
-    return key.strip().lower(), value.strip()
-
-
-def split_keys(args: Sequence[str], keys: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
-    """Pull the `KEY=value` arguments whose key (any case) is one of `keys` out of `args`:
-    `-> ({key: value}, the other arguments unchanged)`; a later value wins."""
-    own: Dict[str, str] = {}
-    rest: List[str] = []
-    for arg in args:
-        name, value = key_value(arg)
-        if name in keys:
-            own[name] = value
-        else:
-            rest.append(arg)
-    return own, rest
 
 
 def parse_overrides(args: Sequence[str], base: Optional[Config] = None) -> Config:

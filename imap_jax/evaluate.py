@@ -14,11 +14,12 @@ Videos (`VIDEO=<file.gif|file.mp4>`): one deterministic episode of seed 0. MaMuJ
 rendered off screen with `mujoco.Renderer` (`envs.mamujoco.render`: the tracking camera, the
 episode's return written on the frames, `VIDEO_SIZE=320x240`); `MUJOCO_GL=egl` is used on Linux
 unless set. Combat scenarios are drawn with `envs.combat.render`, and are rendered to
-`<run dir>/episode.gif` even without `VIDEO=` (`RENDER=` is the older name of the key).
+`<run dir>/episode.gif` even without `VIDEO=` (`RENDER=` is the older name of the key). Drawing
+and videos need matplotlib / pillow (`pip install -e '.[experiments]'`); without them the scores
+are still written, and the line in place of the video names the extra.
 """
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import platform
@@ -32,12 +33,13 @@ import numpy as np
 
 from envs.core import ACTION_BOUND
 from imap_jax.checkpoint import CKPT_DIR, Checkpointer, ResumeError, config_of, write_json_atomic
-from imap_jax.config import ConfigError, key_value
+from imap_jax.keys import ConfigError, key_value, missing_extra
 
 DEFAULT_EPISODES = 10
 EVAL_FILE = "eval.json"   # `eval` writes its result here too, in the run folder
 WON_KEY = "won"
-RENDER_MODULE = "envs.combat.render"
+# the pip package of each optional module that drawing and videos import (the experiments extra)
+PACKAGES = {"matplotlib": "matplotlib", "PIL": "pillow", "imageio": "imageio"}
 COMBAT_FRAME_MS = 120
 USAGE = ("usage: python -m imap_jax eval RUN=<run dir> [EPISODES=10] [SEED=0] [STEP=<iteration>] "
          "[VIDEO=<file.gif|.mp4>] [VIDEO_SIZE=320x240]")
@@ -140,10 +142,11 @@ def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional
     if trainer.config.family != "combat":
         return None
     try:
-        render = importlib.import_module(RENDER_MODULE)
-    except ImportError:
-        return f"no rendering: {RENDER_MODULE} is not available in this checkout."
-    import matplotlib
+        import matplotlib
+        import PIL  # noqa: F401  (the frames and the GIF)
+    except ImportError as err:
+        return f"no rendering: {_missing('drawing a combat episode', err)}."
+    from envs.combat import render
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -181,6 +184,12 @@ def render_episode(trainer, actor_params, path: Path, seed: int = 0) -> Optional
     write_video(path, images, fps=1000.0 / COMBAT_FRAME_MS)
     outcome = "won" if frames[-1]["won"] else "not won"
     return f"rendered {len(frames) - 1} steps ({outcome}) to {path}"
+
+
+def _missing(feature: str, err: ImportError) -> str:
+    """The one line naming the extra that brings the module `err` missed."""
+    module = (err.name or "").split(".")[0]
+    return missing_extra(feature, PACKAGES.get(module, module or "an optional package"))
 
 
 def play_episode(env, policy, actor_params, key):
@@ -285,9 +294,10 @@ def main(args: List[str]) -> int:
 
         try:
             result["video"] = render_video(trainer, first_actor, Path(opts["video"]), 0, size)
-        except (NoGLError, ValueError) as err:
+        except (NoGLError, ValueError, ImportError) as err:
             print(json.dumps(result, indent=2))
-            print(f"error: no video written: {err}", file=sys.stderr)
+            why = _missing(f"VIDEO={opts['video']}", err) if isinstance(err, ImportError) else err
+            print(f"error: no video written: {why}", file=sys.stderr)
             return 2
     elif config.family == "combat":
         result["video"] = render_episode(trainer, first_actor, run_dir / "episode.gif")

@@ -1,5 +1,6 @@
 """The host loop you can trust: chunks, host labels, checkpoints, resume, the NaN stop, JSON
-lines and TensorBoard. (The compiled side is `imap_jax.train`; the command line `imap_jax.cli`.)
+lines and TensorBoard (optional: without tensorboardX, the core install, one note and no tb/).
+(The compiled side is `imap_jax.train`; the command line `imap_jax.cli`.)
 
     summary = run(config, run_dir)                 # a fresh run
     summary = run(config_of(run_dir), run_dir, resume=True)   # continue a killed run
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
@@ -44,6 +46,7 @@ from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this m
     save_actor, write_json_atomic,
 )
 from imap_jax.config import Config
+from imap_jax.keys import missing_extra
 from imap_jax.train import FINITE_KEY, LOSS_MARK, RETURN_KEY, Trainer, TrainState
 
 
@@ -187,20 +190,31 @@ def _bad_update_message(metrics, j: int, it: int, limit: float, ckpt: Checkpoint
 
 
 class _TensorBoard:
-    """Scalars to `<run_dir>/tb` (tensorboardX), one point per iteration at its env-step count."""
+    """Scalars to `<run_dir>/tb` (tensorboardX), one point per iteration at its env-step count.
+    Optional: without tensorboardX (the core install) it says so in one line and writes nothing;
+    metrics.jsonl holds the same scalars."""
 
     def __init__(self, directory: Path, purge_step: Optional[int]):
-        from tensorboardX import SummaryWriter
-
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            print(f"note: {missing_extra('TensorBoard logging', 'tensorboardX')}; skipped "
+                  f"(metrics.jsonl has every scalar).", file=sys.stderr)
+            self.writer = None
+            return
         self.writer = SummaryWriter(str(directory), purge_step=purge_step)
 
     def write(self, row: Dict[str, Any]) -> None:
+        if self.writer is None:
+            return
         step = row["env_steps"]
         for name, value in row.items():
             if isinstance(value, (int, float)) and name not in ("iteration", "env_steps"):
                 self.writer.add_scalar(name, value, step)
 
     def close(self) -> None:
+        if self.writer is None:
+            return
         self.writer.flush()
         self.writer.close()
 
@@ -235,14 +249,14 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     """
     from tqdm import tqdm
 
-    run_dir = Path(run_dir) if run_dir is not None else run_dir_for(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
     mesh = mesh or default_mesh(config.seeds)
     parallel.check_divisible(config.seeds, mesh.devices.size)
     sharding = parallel.seed_sharding(mesh)
     if runner is not None and runner.config != config:
         raise ValueError("run(runner=...) needs a runner built from the same config")
-    runner = runner or Runner(config)
+    runner = runner or Runner(config)   # builds the env: a bad option fails before the run folder exists
+    run_dir = Path(run_dir) if run_dir is not None else run_dir_for(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
     state = runner.init(jax.device_put(runner.keys(), sharding))
     ckpt = Checkpointer(run_dir / CKPT_DIR, keep=config.ckpt_keep)
     metrics_path = run_dir / METRICS_FILE

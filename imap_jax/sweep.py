@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imap_jax.config import Config, ConfigError, key_value, parse_overrides
+from imap_jax.keys import missing_extra
 from imap_jax.train import FINITE_KEY, RETURN_KEY, Trainer
 
 # Float keys read only inside the compiled math (no shapes, no Python branches); each is
@@ -149,9 +150,16 @@ def markdown(rows: List[Dict[str, Any]], seeds: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(rows: List[Dict[str, Any]], path: Path) -> Path:
-    import matplotlib
+def plot(rows: List[Dict[str, Any]], path: Path) -> Optional[Path]:
+    """`final_return.png`; without matplotlib (the core install) one note and None."""
+    try:
+        import matplotlib
+    except ImportError:
+        import sys
 
+        print(f"note: {missing_extra('the sweep plot ' + path.name, 'matplotlib')}; skipped "
+              f"(table.md has the same numbers).", file=sys.stderr)
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -181,8 +189,8 @@ def run(config: Config, points: List[Dict[str, float]], run_dir: Optional[Path] 
 
     stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
     run_dir = Path(run_dir or Path(config.out_dir) / f"sweep_{config.env}_{config.algo}_{stamp}")
+    runner = SweepRunner(config, points)   # builds the env before the sweep folder exists
     run_dir.mkdir(parents=True, exist_ok=True)
-    runner = SweepRunner(config, points)
     write_json_atomic(run_dir / CONFIG_FILE, config.to_dict())
     write_json_atomic(run_dir / "grid.json", {"points": points, "seeds": config.seeds,
                                               "slot": "point * seeds + seed"})

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from typing import Dict, Tuple
 
-from envs.core import unknown_name
-from envs.mamujoco.env import (DEFAULT_PHYSICS, PHYSICS_CHOICES, PHYSICS_PRESETS, REWARD_MODES,
+from envs.core import Option, check_overrides, unknown_name
+from envs.mamujoco.env import (DEFAULT_PHYSICS, PHYSICS_CHOICES, PHYSICS_PRESETS, REWARD_MODES,  # noqa: F401
                                MaMuJoCoEnv, resolve_physics)
 from envs.mamujoco.tasks import TASKS
 
@@ -28,25 +28,27 @@ ALIASES: Dict[str, str] = {
     "swimmer": "swimmer_2x1",
     "reacher": "reacher_2x1",
 }
-OVERRIDES = ("agent_obsk", "reward", "physics", "episode_length")
+# the options of `make` (envs.core.Option); episode_length None = the task's own (-v5: 1000)
+OPTIONS: Dict[str, Option] = {
+    "agent_obsk": Option("whole", low=0),
+    "reward": Option("choice", choices=REWARD_MODES),
+    "physics": Option("choice", choices=PHYSICS_CHOICES),
+    "episode_length": Option("whole", low=1, none=True),
+}
+OVERRIDES = tuple(OPTIONS)
 
 __all__ = ["NAMES", "ALIASES", "PHYSICS_CHOICES", "PHYSICS_PRESETS", "DEFAULT_PHYSICS",
-           "MaMuJoCoEnv", "check_options", "make"]
+           "MaMuJoCoEnv", "OPTIONS", "check_options", "make"]
 
 
 def check_options(name: str, **overrides) -> None:
-    """Check override names and the cheap-to-check values without building anything.
+    """Check every override's name and value against `OPTIONS` without building anything.
 
-    Raises TypeError for an unknown override, `envs.core.UnknownNameError` for an unknown
-    physics backend or reward mode.
+    Raises `envs.core.UnknownOptionError` (a TypeError) for an unknown override,
+    `envs.core.OptionChoiceError` (an UnknownNameError) for an unknown physics backend or reward
+    mode, `envs.core.OptionError` for any other bad value.
     """
-    unknown = set(overrides) - set(OVERRIDES)
-    if unknown:
-        raise TypeError(f"unknown override(s) {sorted(unknown)}; valid: {', '.join(OVERRIDES)}")
-    if "physics" in overrides:
-        resolve_physics(overrides["physics"])
-    if "reward" in overrides and overrides["reward"] not in REWARD_MODES:
-        raise unknown_name("reward mode", overrides["reward"], REWARD_MODES)
+    check_overrides(name, overrides, OPTIONS)
 
 
 def make(name: str, **overrides) -> MaMuJoCoEnv:

@@ -9,9 +9,12 @@ from pathlib import Path
 import imap_jax
 
 PACKAGE = Path(imap_jax.__file__).parent
-# Modules allowed to load a module by name, and why. evaluate.py: `envs.combat.render` (outside
-# this package, so no edge of the graph below), imported only when a video is asked for.
-IMPORTLIB_USERS = {"imap_jax.evaluate"}
+# Modules allowed to load a module by name, and why: none (evaluate.py imports its renderers
+# statically, inside the functions that draw).
+IMPORTLIB_USERS = set()
+# the bottom module: keys and errors (ConfigError, the KEY=value parser); it imports nothing of
+# the package or of envs, so any module may import it
+BOTTOM = "imap_jax.keys"
 NOT_IMPORTED = {"imap_jax.__main__"}   # runs the command line when imported
 
 
@@ -65,6 +68,30 @@ def test_the_import_graph_is_acyclic_and_static():
     for name in wing:
         assert graph[name] <= wing, f"{name} imports {sorted(graph[name] - wing)}"
     assert order.index("imap_jax.judges.registry") < order.index("imap_jax.config")
+    assert graph[BOTTOM] == set(), f"{BOTTOM} imports {sorted(graph[BOTTOM])}"
+    assert BOTTOM in graph["imap_jax.config"]   # config re-exports ConfigError and the parser
+
+
+def _top_level_imports(path):
+    """The top-level package of every module `path` imports anywhere in its file (relative
+    imports as the package itself)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            found.add("imap_jax" if node.level else (node.module or "").split(".")[0])
+    return found
+
+
+def test_the_bottom_module_imports_only_the_standard_library():
+    path = _modules()[BOTTOM]
+    imported = _top_level_imports(path)
+    assert not imported & {"imap_jax", "envs"}, f"{BOTTOM} imports {sorted(imported & {'imap_jax', 'envs'})}"
+    assert imported <= set(sys.stdlib_module_names) | {"__future__"}, sorted(imported)
+    from imap_jax import config, keys   # re-exported: every old import keeps working
+    assert config.ConfigError is keys.ConfigError
+    assert (config.key_value, config.split_keys) == (keys.key_value, keys.split_keys)
 
 
 def test_every_module_imports_in_a_fresh_interpreter():
