@@ -19,6 +19,11 @@ The two orders are averaged (cancelling position bias) into (a better, b better,
 server is down, slow, or answers nonsense for both orders, the pair gets the rule label
 (returns compared) and is counted in `stats`. Training never stops because of the judge.
 
+The prompt form (`form`, `imap_jax.judges.llm_forms`) is the paper's chat prompt by default;
+Gemma 3 270M (a model name such as `gemma3-270m`) gets the per-episode `rating` form, where each
+episode is rated 0-9 on its own and a pair compares the expected ratings (measured in
+experiments/results/judges_gemma/).
+
 Answers are cached on disk (JSON lines), keyed by model, prompt version, scenario and the two
 trajectory summaries, so a pair seen again costs nothing. Requests run concurrently on a bounded
 thread pool, each with a timeout and retries with exponential backoff; after a refused
@@ -42,9 +47,14 @@ from typing import Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from imap_jax.judges.base import Judge, rule_labels
-from imap_jax.judges.llm_client import RETRYABLE, JudgeCache, JudgeRequestError, chat_url, post_json
+from imap_jax.judges.llm_client import (
+    RETRYABLE, JudgeCache, JudgeRequestError, chat_url, completions_url, post_json,
+)
+from imap_jax.judges.llm_forms import (
+    RATING_TIE, default_form, expected_rating, get_form, rating_label,
+)
 from imap_jax.judges.llm_prompt import (
-    ANSWERS, PREFILL, PROMPT_VERSION, ScenarioInfo, build_prompt, parse_logprobs, parse_text, summarize,
+    PREFILL, PROMPT_VERSION, ScenarioInfo, parse_logprobs, parse_text, summarize,
 )
 
 DEFAULT_URL = "http://127.0.0.1:8080"
@@ -72,7 +82,7 @@ def _rule_half(returns_a, returns_b):
 class _Answer:
     """Outcome of one prompt (one order of one pair)."""
 
-    probs: Optional[np.ndarray]  # [3] over ANSWERS, None when failed
+    probs: Optional[np.ndarray]  # [len(form.answers)], None when failed
     counts: Dict[str, int] = field(default_factory=dict)
     latency_s: float = 0.0
 
@@ -91,13 +101,17 @@ class LLMJudge:
         `backoff_s`.
       batch_timeout_s: wall-clock limit of one `judge` call; unanswered pairs fall back.
       max_tokens: generation limit; the answer is the first token, a few more let verbose
-        servers finish `#1`.
+        servers finish `#1`; None: 4 for the chat form, 1 for completion forms (whose prompt
+        ends right before the digit: every further token only costs time).
       logprobs: ask for `top_logprobs` to get soft answers.
       prefill: pre-fill the assistant turn with `#` (llama-server does this by default; vLLM via
         `continue_final_message`, sent too).
       both_orders: ask (a, b) and (b, a) and average, cancelling position bias.
       on_tie: `"rule"` (the paper: a `#0` answer keeps the rule label) or `"half"` (label 0.5).
-      extra_body: merged into each request; the default turns Qwen3's thinking off.
+      extra_body: merged into each request; the default turns Qwen3's thinking off (chat
+        forms; none for completion forms).
+      form: prompt form, a name in `llm_forms.FORMS` (`chat`, `completion`, `fewshot`,
+        `rating`); None: `llm_forms.default_form(model)` (`rating` for Gemma 3 270M, else `chat`).
       down_cooldown_s: after a refused connection, fail fast for this long.
       fallback: `(returns_a [P], returns_b [P]) -> (p [P], valid [P])`; default the rule labels
         with equal returns kept at 0.5 (`ties="half"`).
@@ -115,7 +129,7 @@ class LLMJudge:
         max_retries: int = 2,
         backoff_s: float = 0.5,
         batch_timeout_s: Optional[float] = 600.0,
-        max_tokens: int = 4,
+        max_tokens: Optional[int] = None,
         logprobs: bool = True,
         prefill: bool = True,
         both_orders: bool = True,
@@ -124,12 +138,14 @@ class LLMJudge:
         down_cooldown_s: float = 30.0,
         fallback: Optional[Callable[[np.ndarray, np.ndarray],
                                     Tuple[np.ndarray, np.ndarray]]] = None,
+        form: Optional[str] = None,
     ):
         if on_tie not in ("rule", "half"):
             raise ValueError(f"on_tie must be 'rule' or 'half', got {on_tie!r}")
         if concurrency < 1:
             raise ValueError(f"concurrency must be >= 1, got {concurrency}")
-        self.url = chat_url(url)
+        self.form = get_form(form or default_form(model))
+        self.url = chat_url(url) if self.form.endpoint == "chat" else completions_url(url)
         self.model = model
         self.scenario = scenario
         self.cache = JudgeCache(cache_path)
@@ -138,17 +154,24 @@ class LLMJudge:
         self.max_retries = max_retries
         self.backoff_s = backoff_s
         self.batch_timeout_s = batch_timeout_s
-        self.max_tokens = max_tokens
+        self.max_tokens = (4 if self.form.endpoint == "chat" else 1) if max_tokens is None \
+            else max_tokens
         self.logprobs = logprobs
         self.prefill = prefill
         self.both_orders = both_orders
         self.on_tie = on_tie
-        self.extra_body = ({"chat_template_kwargs": {"enable_thinking": False}}
-                           if extra_body is None else dict(extra_body))
+        default_extra = ({"chat_template_kwargs": {"enable_thinking": False}}
+                         if self.form.endpoint == "chat" else {})
+        self.extra_body = default_extra if extra_body is None else dict(extra_body)
         self.down_cooldown_s = down_cooldown_s
         self.fallback = fallback or _rule_half
         self.totals: Dict[str, float] = {}
         self.last_stats: Dict[str, float] = {}
+        # per pair of the last call: each order's answer (first, second, similar) [P, 2, 3]
+        # (order 0 shows a first; nan where missing) for pairwise forms, the expected ratings
+        # (a, b) [P, 2] for the rating form
+        self.last_orders: Optional[np.ndarray] = None
+        self.last_ratings: Optional[np.ndarray] = None
         self._down_until = 0.0
         self._down_lock = threading.Lock()
         self._pool: Optional[concurrent.futures.ThreadPoolExecutor] = None
@@ -164,14 +187,24 @@ class LLMJudge:
 
     # -- one prompt -------------------------------------------------------------------------
 
-    def cache_key(self, s1: Dict[str, object], s2: Dict[str, object]) -> str:
-        """Key of the answer to `build_prompt(s1, s2)` for this model and prompt version."""
-        blob = json.dumps([self.model, PROMPT_VERSION, self.scenario.name, s1, s2],
+    def cache_key(self, s1: Dict[str, object], s2: Optional[Dict[str, object]] = None) -> str:
+        """Key of the answer to the prompt on `s1, s2` (`s2` None: one episode) for this model,
+        prompt version and form (the `chat` form's key leaves the form out, as before forms)."""
+        head = [self.model, PROMPT_VERSION] + ([] if self.form.name == "chat" else [self.form.name])
+        blob = json.dumps(head + [self.scenario.name, s1, s2],
                           sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode("utf-8")).hexdigest()
 
     def request_body(self, prompt: str) -> dict:
-        """The chat-completions request for one prompt."""
+        """The request for one prompt: chat-completions for the `chat` form, else a plain
+        completion of the text (which ends right before the answer digit)."""
+        if self.form.endpoint == "completion":
+            body = {"model": self.model, "prompt": prompt, "max_tokens": self.max_tokens,
+                    "temperature": 0.0}
+            if self.logprobs:
+                body["logprobs"] = 20
+            body.update(self.extra_body)
+            return body
         messages = [{"role": "user", "content": prompt}]
         body = {"model": self.model, "messages": messages, "max_tokens": self.max_tokens,
                 "temperature": 0.0}
@@ -219,24 +252,37 @@ class LLMJudge:
         return _Answer(None, counts, time.monotonic() - start)
 
     def _parse_reply(self, reply: dict, counts: Dict[str, int]) -> Optional[np.ndarray]:
+        completion = self.form.endpoint == "completion"
         try:
             choice = reply["choices"][0]
-            content = choice["message"].get("content") or ""
+            content = (choice["text"] if completion else choice["message"].get("content")) or ""
         except (KeyError, IndexError, TypeError, AttributeError):
             counts["error_bad_reply"] = counts.get("error_bad_reply", 0) + 1
             return None
-        probs = parse_logprobs(choice, self.prefill) if self.logprobs else None
+        timings = reply.get("timings") if isinstance(reply, dict) else None
+        if isinstance(timings, dict):  # llama.cpp: prompt tokens processed / reused, times
+            for name, key in (("server_prompt_tokens", "prompt_n"), ("server_cached_tokens",
+                              "cache_n"), ("server_prompt_ms", "prompt_ms")):
+                if isinstance(timings.get(key), (int, float)):
+                    counts[name] = counts.get(name, 0) + timings[key]
+        prefilled = self.prefill or completion  # a completion prompt ends before the digit
+        answers = self.form.answers
+        probs = parse_logprobs(choice, prefilled, answers) if self.logprobs else None
         if probs is not None:
             counts["logprob_answers"] = counts.get("logprob_answers", 0) + 1
             return probs
-        text = content if (not self.prefill or content.lstrip().startswith(PREFILL)) \
-            else PREFILL + content
-        index = parse_text(text)
+        if self.form.per_episode:
+            digit = content.strip().lstrip(PREFILL)[:1]
+            index = answers.index(digit) if digit and digit in answers else None
+        else:
+            text = content if (not prefilled or content.lstrip().startswith(PREFILL)) \
+                else PREFILL + content
+            index = parse_text(text)
         if index is None:
             counts["error_unparsed"] = counts.get("error_unparsed", 0) + 1
             return None
         counts["text_answers"] = counts.get("text_answers", 0) + 1
-        return np.eye(len(ANSWERS))[index]
+        return np.eye(len(answers))[index]
 
     def _ask_cached(self, key: str, prompt: str) -> _Answer:
         answer = self._ask(prompt)
@@ -280,7 +326,8 @@ class LLMJudge:
 
         summaries_a = [summarize(f, self.scenario) for f in features_a]
         summaries_b = [summarize(f, self.scenario) for f in features_b]
-        orders = ((0, 1), (1, 0)) if self.both_orders else ((0, 1),)
+        per_episode = self.form.per_episode
+        orders = ((0, 1), (1, 0)) if self.both_orders and not per_episode else ((0, 1),)
         stats: Dict[str, float] = {"pairs": n_pairs}
 
         def add(name, value=1):
@@ -294,11 +341,17 @@ class LLMJudge:
                 pair_keys.append(None)
                 continue
             keys = []
-            for first, second in orders:
-                s1, s2 = (sa, sb)[first], (sa, sb)[second]
-                key = self.cache_key(s1, s2)
-                keys.append(key)
-                wanted.setdefault(key, (s1, s2))
+            if per_episode:  # one prompt per episode: keys of a, then b
+                for s in (sa, sb):
+                    key = self.cache_key(s)
+                    keys.append(key)
+                    wanted.setdefault(key, (s, None))
+            else:
+                for first, second in orders:
+                    s1, s2 = (sa, sb)[first], (sa, sb)[second]
+                    key = self.cache_key(s1, s2)
+                    keys.append(key)
+                    wanted.setdefault(key, (s1, s2))
             pair_keys.append(keys)
 
         answers: Dict[str, Optional[np.ndarray]] = {}
@@ -311,7 +364,7 @@ class LLMJudge:
                 add("cache_hits")
             else:
                 futures[self._executor().submit(
-                    self._ask_cached, key, build_prompt(s1, s2, self.scenario))] = key
+                    self._ask_cached, key, self.form.prompt(s1, s2, self.scenario))] = key
         latencies = []
         if futures:
             done, not_done = concurrent.futures.wait(futures, timeout=self.batch_timeout_s)
@@ -326,16 +379,34 @@ class LLMJudge:
                 if answer.probs is not None:
                     latencies.append(answer.latency_s)
 
+        self.last_orders = np.full((n_pairs, 2, 3), np.nan)
+        self.last_ratings = np.full((n_pairs, 2), np.nan)
         for i, keys in enumerate(pair_keys):
             if keys is None:
                 add("empty")
                 add("fallbacks")
+                continue
+            if per_episode:
+                probs_a, probs_b = answers.get(keys[0]), answers.get(keys[1])
+                if probs_a is None or probs_b is None:
+                    add("fallbacks")
+                    continue
+                p_i, diff = rating_label(probs_a, probs_b)
+                self.last_ratings[i] = (expected_rating(probs_a), expected_rating(probs_b))
+                if self.on_tie == "rule" and abs(diff) < RATING_TIE:
+                    add("ties")
+                    add("fallbacks")
+                    continue
+                p[i] = p_i
+                valid[i] = True
+                add("llm_labels")
                 continue
             got = []
             for (first, _), key in zip(orders, keys):
                 probs = answers.get(key)
                 if probs is None:
                     continue
+                self.last_orders[i, first] = probs
                 # (a better, b better, tie) from this order's (1st, 2nd, tie)
                 got.append(probs if first == 0 else probs[[1, 0, 2]])
             if not got:
@@ -397,10 +468,12 @@ def judge_metrics(stats: Dict[str, float], prefix: str = "judge/") -> Dict[str, 
     return out
 
 
-def judge_factory(env, config) -> Judge:
+def judge_factory(env, config, form: Optional[str] = None, on_tie: str = "rule") -> Judge:
     """The registry's factory for `JUDGE=llm`: an `LLMJudge` for a combat env from the Config's
     `llm_url`, `llm_model`, `llm_cache` (`off`: memory only), `llm_concurrency`, `llm_timeout_s`
-    (filled when the Config was built, see `SETTINGS`); its fallback is the rule judge with `TIES`."""
+    (filled when the Config was built, see `SETTINGS`); its fallback is the rule judge with `TIES`.
+    The prompt form follows the model (`llm_forms.default_form`); `form` and `on_tie` are for
+    tools such as experiments.judge_agreement (the registry passes neither)."""
     missing = [a for a in ("race", "num_allies", "num_enemies", "unit_type_names")
                if not hasattr(env, a)]
     if missing:
@@ -410,6 +483,6 @@ def judge_factory(env, config) -> Judge:
     judge = LLMJudge.from_env(
         env, url=config.llm_url, model=config.llm_model,
         cache_path=None if config.llm_cache == LLM_CACHE_OFF else config.llm_cache,
-        concurrency=config.llm_concurrency, timeout_s=config.llm_timeout_s, on_tie="rule",
-        fallback=lambda ra, rb: rule_labels(ra, rb, ties))
+        concurrency=config.llm_concurrency, timeout_s=config.llm_timeout_s, on_tie=on_tie,
+        fallback=lambda ra, rb: rule_labels(ra, rb, ties), form=form)
     return Judge(judge, host=True)

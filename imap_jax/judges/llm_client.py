@@ -105,3 +105,16 @@ def post_json(url: str, body: dict, timeout_s: float) -> dict:
         return json.loads(raw)
     except ValueError:
         raise JudgeRequestError("bad_json", raw[:80].decode("utf-8", "replace")) from None
+
+
+def completions_url(url: str) -> str:
+    """The (plain text) completions endpoint for a base URL (`http://host:port`, `.../v1`, the
+    full endpoint, or a chat-completions endpoint)."""
+    url = url.rstrip("/")
+    if url.endswith("/chat/completions"):
+        url = url[: -len("/chat/completions")]
+    if url.endswith("/completions"):
+        return url
+    if url.endswith("/v1"):
+        return url + "/completions"
+    return url + "/v1/completions"

@@ -197,13 +197,16 @@ def parse_text(text: str) -> Optional[int]:
     return ANSWERS.index(found.pop())
 
 
-def _answer_token(token: str) -> Optional[str]:
+def _answer_token(token: str, answers: Sequence[str] = ANSWERS) -> Optional[str]:
     t = token.strip().lstrip(PREFILL).strip()
-    return t if t in ANSWERS else None
+    return t if t in answers else None
 
 
-def parse_logprobs(choice: dict, prefilled: bool) -> Optional[np.ndarray]:
-    """Soft answer `[3]` (probabilities of ANSWERS, summing to 1) from a chat choice's logprobs.
+def parse_logprobs(choice: dict, prefilled: bool,
+                   answers: Sequence[str] = ANSWERS) -> Optional[np.ndarray]:
+    """Soft answer `[len(answers)]` (probabilities of `answers`, default ANSWERS, summing to 1)
+    from a chat or completion choice's logprobs (llama.cpp and vLLM send both in the chat
+    layout, `logprobs.content[i].top_logprobs`).
 
     Uses the position of the answer digit, which must open the reply: the first token (after a
     `#` pre-fill, or a token like `#1`), or the second after a leading `#`. Returns None when the
@@ -214,17 +217,18 @@ def parse_logprobs(choice: dict, prefilled: bool) -> Optional[np.ndarray]:
     for i, entry in enumerate(entries[:2]):
         token = entry.get("token", "")
         opens = prefilled if i == 0 else entries[0].get("token", "").strip() == PREFILL
-        if _answer_token(token) is not None and (opens or token.strip().startswith(PREFILL)):
+        if (_answer_token(token, answers) is not None
+                and (opens or token.strip().startswith(PREFILL))):
             position = i
             break
     if position is None:
         return None
-    mass = np.zeros(len(ANSWERS))
+    mass = np.zeros(len(answers))
     for alt in entries[position].get("top_logprobs") or []:
-        digit = _answer_token(alt.get("token", ""))
+        digit = _answer_token(alt.get("token", ""), answers)
         logprob = alt.get("logprob")
         if digit is not None and isinstance(logprob, (int, float)) and math.isfinite(logprob):
-            mass[ANSWERS.index(digit)] += math.exp(logprob)
+            mass[list(answers).index(digit)] += math.exp(logprob)
     if mass.sum() <= 0:
         return None
     return mass / mass.sum()

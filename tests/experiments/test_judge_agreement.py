@@ -88,3 +88,39 @@ def test_features_vs_llm_end_to_end_with_a_fake_server(capsys):
     out = capsys.readouterr().out
     assert "features vs llm: decisive agreement" in out
     assert re.search(r"llm \(fake at .*\): .*llm_labels 6", out)
+
+
+def test_agreement_where_the_reference_decides_counts_ties_half():
+    ref = np.array([1.0, 0.0, 1.0, 0.5, 0.0, 1.0])
+    p = np.array([0.9, 0.4, 0.5, 0.9, 0.7, 0.51])
+    got = ja.agreement_where_decided(ref, p, n_boot=200)
+    # ref decides 5 pairs: agree, agree, tie (half), disagree, agree (0.51 is on a's side)
+    assert got["n"] == 5 and got["agreement"] == pytest.approx(3.5 / 5)
+    assert got["ci_low"] <= got["agreement"] <= got["ci_high"]
+    assert got["decisive_share"] == pytest.approx(3 / 5)
+    lo, hi = ja.bootstrap_ci(np.ones(10))
+    assert lo == hi == 1.0 and all(math.isnan(x) for x in ja.bootstrap_ci(np.array([])))
+
+
+def test_llm_forms_become_judges_on_the_same_pairs(tmp_path, capsys):
+    def first_wins(body):
+        return answer("#1", {"1": -0.1, "2": -2.5})
+
+    out = tmp_path / "agreement.json"
+    with FakeChatServer(first_wins) as server:
+        labels = ja.main(["--source", "synthetic", "--env", "terran_5_vs_5", "--judges",
+                          "rule,llm", "--episodes", "16", "--pairs", "5", "--llm-form", "chat",
+                          "--llm-on-tie", "half", "--llm-url", server.url, "--llm-model", "fake",
+                          "--json", str(out)])
+    assert set(labels) == {"rule", "llm:chat"}
+    np.testing.assert_allclose(labels["llm:chat"], 0.5, atol=1e-6)  # both orders cancel
+    text = capsys.readouterr().out
+    assert "position bias: P(first) - P(second) +0.8" in text
+    import json
+
+    data = json.loads(out.read_text())
+    summary = data["judges"]["llm:chat"]
+    assert summary["order_consistency"] == 0.0 and summary["form"] == "chat"
+    assert "vs_rule_where_it_decides" in summary and data["pairs"] == 5
+    with pytest.raises(SystemExit):
+        ja.parse_args(["--judges", "rule,llm", "--llm-form", "sonnet"])
