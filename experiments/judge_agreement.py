@@ -263,8 +263,12 @@ def build_judge(name: str, env, args: argparse.Namespace) -> Judge:
     if base == "llm" and (form or args.llm_on_tie != "rule"):
         from imap_jax.judges import llm
 
-        return llm.judge_factory(env, config, form=form or None, on_tie=args.llm_on_tie)
-    return registry.get_judge(base, env, config)
+        judge = llm.judge_factory(env, config, form=form or None, on_tie=args.llm_on_tie)
+    else:
+        judge = registry.get_judge(base, env, config)
+    if base == "llm":  # a measurement waits for every answer (training cuts a batch at 600 s)
+        judge.fn.batch_timeout_s = args.llm_batch_timeout
+    return judge
 
 
 def llm_summary(judge, labels: Dict[str, np.ndarray], name: str, args: argparse.Namespace,
@@ -353,8 +357,8 @@ def _git_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, text=True,
                               capture_output=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "experiments",
-                                "imap_jax"], cwd=here, text=True, capture_output=True).stdout
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", ":/experiments",
+                                ":/imap_jax"], cwd=here, text=True, capture_output=True).stdout
         return head + ("+dirty" if dirty.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return ""
@@ -386,6 +390,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     parser.add_argument("--llm-cache", default=LLM_CACHE_OFF,
                         help="LLM_CACHE: a JSON-lines answer cache; default off (memory only)")
     parser.add_argument("--llm-concurrency", type=int, default=8)
+    parser.add_argument("--llm-batch-timeout", type=float, default=None,
+                        help="cut the LLM's batch after this many seconds (unanswered pairs get "
+                             "the rule label); default none: wait for every answer")
     parser.add_argument("--llm-timeout", type=float, default=60.0)
     parser.add_argument("--serve-smollm2", action="store_true",
                         help="start SmolLM2-135M in-process (xllamacpp) and judge with it")
