@@ -9,6 +9,7 @@ plotted values, so a number quoted from the figure can be read back.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -41,9 +42,18 @@ def series(rows: Sequence[Dict], key: str, every: int):
                 np.nanmean(vals[:cut].reshape(blocks, every, -1), axis=1), per_seed)
 
 
+# method options shown in a run's label where its config.json differs from Config's default
+LABEL_KEYS = ("judge", "rm_warmup", "pref_gamma", "ties", "awbc_beta", "awbc_norm", "stagger", "adv_norm",
+              "local_delta", "pref_buffer", "ent_coef")
+
+
 def label_of(run_dir: Path) -> str:
+    """`"<env> <algo>"` and every LABEL_KEYS option the run set away from its default."""
+    from imap_jax.config import Config
+
     cfg = json.loads((run_dir / "config.json").read_text())
-    extra = f" RM_WARMUP={cfg['rm_warmup']}" if cfg.get("rm_warmup") else ""
+    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+    extra = "".join(f" {k.upper()}={cfg[k]}" for k in LABEL_KEYS if k in cfg and cfg[k] != defaults[k])
     return f"{cfg['env']} {cfg['algo']}{extra}"
 
 
