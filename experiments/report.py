@@ -11,7 +11,9 @@ paper's tables, and beside it the interquartile mean with a 95% stratified boots
 interval from `rliable`), `curves.png` (learning curves, mean and std band over seeds, one panel
 per task), `boxes.png` (final scores per algorithm, one panel per task) and `marl_eval.json`
 (the raw-data layout of instadeepai/marl-eval: env -> task -> algorithm -> seed_<s> -> step_<k>
-with per-episode returns, win rates in %, and the absolute metrics; `marl_eval_json`).
+with per-episode returns, win rates in [0, 1], and the absolute metrics), with one more
+`marl_eval.<set>.json` per further set marl-eval takes as it is and `marl_eval.md` saying what
+each holds (`marl_eval_files`; `experiments.marl_eval_check` runs marl-eval's pipeline on them).
 
     python -m experiments.report runs/mamujoco_table/results.json
 """
@@ -191,6 +193,9 @@ def plot_boxes(runs: Sequence[Run], out: Path, ylabel: str = "final score") -> P
 # -- marl-eval (instadeepai/marl-eval) ------------------------------------------------------------
 
 MARL_EVAL_FILE = "marl_eval.json"
+MARL_EVAL_MORE = "marl_eval.{}.json"   # a further consistent set (`marl_eval_files`)
+MARL_EVAL_MD = "marl_eval.md"          # what each of them holds
+ALL_STEPS = "all_steps"
 MARL_EVAL_ENVS = {"envs.mamujoco": "mamujoco", "envs.combat": "combat_grid", "envs.toy": "toy"}
 RETURN_METRIC, WIN_RATE_METRIC = "episode_return", "win_rate"
 ABSOLUTE = "absolute_metrics"
@@ -206,54 +211,186 @@ def _marl_eval_env(task: str) -> str:
 
 
 def _win_rate(won: Sequence[float]) -> List[float]:
-    return [100.0 * float(np.mean(won))]
+    """marl-eval's convention: a rate in [0, 1] (its profile thresholds and optimality gap assume
+    it), one element. results.json, table.md and the plots keep the win rate in %."""
+    return [float(np.mean(won))]
 
 
-def _marl_eval_run(run: Run, combat: bool) -> Dict[str, Dict[str, object]]:
-    """One run's `step_<k>` entries (step_count and metrics) and, last, `absolute_metrics`.
+def _run_steps(run: Run) -> List[int]:
+    """The env steps of a run's evaluations (`steps`; with per-seed means only, as many as its curve)."""
+    steps = [int(x) for x in run.get("steps", [])]
+    return steps if "eval_returns" in run else steps[:len(run.get("curve", []))]
+
+
+def _marl_eval_run(run: Run, combat: bool, keep: Sequence[int] | None = None) -> Dict[str, Dict[str, object]]:
+    """One run's `step_<k>` entries (step_count and metrics) and, last, `absolute_metrics`;
+    `keep`: only the evaluations at these env steps (default all), numbered from step_0.
 
     With per-episode scores (`eval_returns`, `eval_won`, `absolute_*`, written by experiments/run.py)
-    the lists hold every evaluation episode's return and the win rate in % (one element, as
-    marl-eval asks for a rate); older results only have the per-seed mean `curve` / `final`,
-    which become one-element lists of the return (MaMuJoCo) or win rate (combat)."""
-    steps = [int(x) for x in run.get("steps", [])]
+    the lists hold every evaluation episode's return and the win rate in [0, 1] (one element, as
+    marl-eval asks for a rate), and the absolute metric is the seed's best policy re-evaluated;
+    older results only have the per-seed mean `curve` / `final`, which become one-element lists of
+    the return (MaMuJoCo) or win rate (combat, % / 100), the absolute metric the final score."""
+    steps = _run_steps(run)
+    keep = set(steps if keep is None else keep)
+    chosen = [(k, step) for k, step in enumerate(steps) if step in keep]
     out: Dict[str, Dict[str, object]] = {}
     if "eval_returns" in run:
-        for k, step in enumerate(steps):
+        for i, (k, step) in enumerate(chosen):
             entry: Dict[str, object] = {"step_count": step,
                                         RETURN_METRIC: [float(x) for x in run["eval_returns"][k]]}
             if "eval_won" in run:
                 entry[WIN_RATE_METRIC] = _win_rate(run["eval_won"][k])
-            out[f"step_{k}"] = entry
+            out[f"step_{i}"] = entry
         absolute: Dict[str, object] = {RETURN_METRIC: [float(x) for x in run["absolute_returns"]]}
         if "absolute_won" in run:
             absolute[WIN_RATE_METRIC] = _win_rate(run["absolute_won"])
     else:
         metric = WIN_RATE_METRIC if combat else RETURN_METRIC
-        for k, (step, value) in enumerate(zip(steps, run.get("curve", []))):
-            out[f"step_{k}"] = {"step_count": step, metric: [float(value)]}
-        absolute = {metric: [float(run["final"])]}
+        scale = 0.01 if combat else 1.0   # a win rate in % -> [0, 1]
+        curve = run.get("curve", [])
+        for i, (k, step) in enumerate(chosen):
+            out[f"step_{i}"] = {"step_count": step, metric: [scale * float(curve[k])]}
+        absolute = {metric: [scale * float(run["final"])]}
     out[ABSOLUTE] = absolute
     return out
 
 
-def marl_eval_json(runs: Sequence[Run]) -> Dict[str, Dict[str, Dict[str, Dict[str, object]]]]:
-    """The raw-data layout of instadeepai/marl-eval: environment -> task -> algorithm ->
-    `seed_<s>` -> `step_<k>` {step_count, metric: [values]} ..., then `absolute_metrics`.
-    Names are lower case (marl-eval lower-cases them). Pass `metrics_to_normalize=["episode_return"]`
-    to its `data_process_pipeline`."""
-    out: Dict[str, Dict[str, Dict[str, Dict[str, object]]]] = {}
-    for run in sorted(runs, key=lambda r: (str(r["env"]), str(r["algo"]), int(r["seed"]))):
+def _cells(runs: Sequence[Run]) -> Dict[str, Dict[str, Dict[str, Dict[int, Run]]]]:
+    """`{env: {task: {algo: {seed: run}}}}`, names lower case (marl-eval lower-cases them), tasks
+    and algorithms in the order they first appear, seeds ascending."""
+    out: Dict[str, Dict[str, Dict[str, Dict[int, Run]]]] = {}
+    for run in runs:
         task, algo = str(run["env"]).lower(), str(run["algo"]).lower()
-        env = _marl_eval_env(task)
-        runs_of = out.setdefault(env, {}).setdefault(task, {}).setdefault(algo, {})
-        runs_of[f"seed_{int(run['seed'])}"] = _marl_eval_run(run, env == "combat_grid")
+        out.setdefault(_marl_eval_env(task), {}).setdefault(task, {}).setdefault(algo, {})[int(run["seed"])] = run
+    for tasks in out.values():
+        for algos in tasks.values():
+            for algo in algos:
+                algos[algo] = dict(sorted(algos[algo].items()))
     return out
 
 
+def _shared(sets) -> List:
+    sets = list(sets)
+    return sorted(set.intersection(*map(set, sets))) if sets else []
+
+
+def _fmt_steps(steps: Sequence[int]) -> str:
+    return f"{len(steps)} evaluation steps ({steps[0]:,} to {steps[-1]:,})" if steps else "no evaluation step"
+
+
+def _block(cells: Dict[str, Dict[str, Dict[int, Run]]], tasks: Sequence[str], algos: Sequence[str],
+           env: str, why: str) -> Tuple[Dict[str, object], str, List[int]] | None:
+    """marl-eval's data for `tasks` x `algos` of one environment (every task has every algorithm),
+    at the seeds and evaluation steps every one of those cells shares; `-> (data, description,
+    steps)`, or None when no seed or no step is shared."""
+    chosen = [cells[t][a] for t in tasks for a in algos]
+    seeds = _shared(c.keys() for c in chosen)
+    steps = _shared(_run_steps(c[s]) for c in chosen for s in seeds)
+    if not seeds or not steps:
+        return None
+    combat = env == "combat_grid"
+    data = {t: {a: {f"seed_{s}": _marl_eval_run(cells[t][a][s], combat, steps) for s in seeds}
+                for a in algos} for t in tasks}
+    longest = max(len(_run_steps(c[s])) for c in chosen for s in seeds)
+    short = [f"{t}/{a} has {min(len(_run_steps(r)) for r in cells[t][a].values())}"
+             for t in tasks for a in algos if any(len(_run_steps(r)) < longest for r in cells[t][a].values())]
+    dropped_steps = "" if longest == len(steps) else (
+        f", the steps every cell shares (the longest curve has {longest}; {', '.join(short)})")
+    best = sum(all("absolute_returns" in c[s] for s in seeds) for c in chosen)
+    absolute = (
+        "the best policy re-evaluated on 10x the evaluation episodes" if best == len(chosen) else
+        "the per-seed final score, and each step holds the seed's mean score, not every episode's "
+        "(results without per-episode scores)" if best == 0 else
+        f"the best policy re-evaluated in {best} cells, the per-seed final score in {len(chosen) - best}")
+    seed_text = f"seeds {seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else \
+        "seeds " + ", ".join(map(str, seeds))
+    more = [f"{t}/{a} has {len(cells[t][a])}" for t in tasks for a in algos if len(cells[t][a]) > len(seeds)]
+    if more:
+        seed_text += f" (the seeds every cell has; {', '.join(more)})"
+    def count(n: int, what: str) -> str:
+        return f"{n} {what}" + ("s" if n != 1 else "")
+
+    text = (f"{env}: {count(len(tasks), 'task')} ({', '.join(tasks)}) x {count(len(algos), 'algorithm')} "
+            f"({', '.join(algos)}) x "
+            f"{seed_text}, {_fmt_steps(steps)}{dropped_steps}; absolute metric: {absolute}"
+            + (f"; {why}" if why else ""))
+    return data, text, steps
+
+
+def marl_eval_files(runs: Sequence[Run]) -> Dict[str, Tuple[Dict[str, object], List[str]]]:
+    """`{file name: (marl-eval raw data, [one line per environment saying what it holds])}`:
+    files marl-eval's pipeline reads unmodified. It needs, within one environment, every task to
+    hold the same algorithms and every run the same seeds and `step_<k>` (same step counts); so:
+
+    - `marl_eval.json`: per environment every task, the algorithms present on every task, at the
+      seeds and evaluation steps all those cells share (a cell with a shorter curve, e.g. a run
+      resumed before the curve was kept across resumes, restricts the steps, not the table);
+    - `marl_eval.<algos>.json`: algorithms present on some tasks only, on those tasks, beside every
+      algorithm present on all of them (one file per set of tasks);
+    - `marl_eval.all_steps.json`: when the shared steps are fewer than the longest curve's, the
+      algorithms whose every cell has all of that curve's steps, at those steps.
+    Nothing is filled in: what no file can hold consistently is left out, and said so."""
+    files: Dict[str, Tuple[Dict[str, object], List[str]]] = {}
+
+    def add(name: str, env: str, block) -> None:
+        if block is not None:
+            data, text, _ = block
+            entry = files.setdefault(name, ({}, []))
+            entry[0][env] = data
+            entry[1].append(text)
+
+    for env, cells in _cells(runs).items():
+        tasks = list(cells)
+        algos = list(dict.fromkeys(a for t in tasks for a in cells[t]))
+        common = [a for a in algos if all(a in cells[t] for t in tasks)]
+        partial = [a for a in algos if a not in common]
+        why = ("left out: " + "; ".join(f"{a} (not on {', '.join(t for t in tasks if a not in cells[t])})"
+                                        for a in partial)) if partial else ""
+        main = _block(cells, tasks, common, env, why) if common else None
+        add(MARL_EVAL_FILE, env, main)
+        groups: Dict[Tuple[str, ...], List[str]] = {}
+        for a in partial:
+            groups.setdefault(tuple(t for t in tasks if a in cells[t]), []).append(a)
+        for where, extra in groups.items():
+            present = [a for a in algos if all(a in cells[t] for t in where)]
+            add(MARL_EVAL_MORE.format("+".join(extra)), env,
+                _block(cells, where, present, env, f"the tasks {', '.join(extra)} ran on, with every algorithm they all have"))
+        if main is not None:
+            longest = max((_run_steps(r) for t in tasks for a in common for r in cells[t][a].values()), key=len)
+            full = [a for a in common if all(set(longest) <= set(_run_steps(r))
+                                             for t in tasks for r in cells[t][a].values())]
+            if full and len(longest) > len(main[2]):
+                add(MARL_EVAL_MORE.format(ALL_STEPS), env, _block(
+                    cells, tasks, full, env, "every step of the longest curve; left out: "
+                    + ", ".join(a for a in common if a not in full) + " (cells without some of those steps)"))
+    return files
+
+
+def marl_eval_json(runs: Sequence[Run]) -> Dict[str, Dict[str, Dict[str, Dict[str, object]]]]:
+    """`marl_eval.json`'s data (`marl_eval_files`): environment -> task -> algorithm ->
+    `seed_<s>` -> `step_<k>` {step_count, metric: [values]} ..., then `absolute_metrics`.
+    Names are lower case (marl-eval lower-cases them). Pass `metrics_to_normalize=["episode_return"]`
+    to its `data_process_pipeline`."""
+    return marl_eval_files(runs).get(MARL_EVAL_FILE, ({}, []))[0]
+
+
+def marl_eval_section(files: Dict[str, Tuple[Dict[str, object], List[str]]]) -> str:
+    """marl_eval.md: what each marl-eval file holds."""
+    lines = ["# marl-eval files", "",
+             "The results in instadeepai/marl-eval's raw-data layout (per-episode returns where the "
+             "results have them, win rates as fractions in [0, 1]), one file per set that its "
+             "pipeline takes as it is (within an environment every task has the same algorithms, "
+             "every run the same seeds and evaluation steps); `python -m "
+             "experiments.marl_eval_check <file>` runs it. Written by `experiments/report.py` from results.json:", ""]
+    for name, (_, texts) in files.items():
+        lines += [f"- `{name}`, {text}" for text in texts]
+    return "\n".join(lines) + "\n"
+
+
 def write_report(results_path: Path, out_dir: Path | None = None, reps: int = 2000) -> Dict[str, Path]:
-    """Write table.md, curves.png, boxes.png and marl_eval.json for one results file; return
-    their paths."""
+    """Write table.md, curves.png, boxes.png and the marl-eval files (`write_marl_eval`) for one
+    results file; return their paths."""
     results = load(results_path)
     runs = results["runs"]
     out_dir = Path(out_dir or Path(results_path).parent)
@@ -264,14 +401,31 @@ def write_report(results_path: Path, out_dir: Path | None = None, reps: int = 20
             header.append(f"- {key}: {json.dumps(results[key]) if isinstance(results[key], dict) else results[key]}")
     table = out_dir / "table.md"
     table.write_text("\n".join(header) + "\n\n" + markdown_table(runs, reps=reps))
-    marl_eval = out_dir / MARL_EVAL_FILE
-    marl_eval.write_text(json.dumps(marl_eval_json(runs), indent=1))
     return {
         "table": table,
         "curves": plot_curves(runs, out_dir / "curves.png"),
         "boxes": plot_boxes(runs, out_dir / "boxes.png"),
-        "marl_eval": marl_eval,
+        **write_marl_eval(runs, out_dir),
     }
+
+
+def write_marl_eval(runs: Sequence[Run], out_dir: Path) -> Dict[str, Path]:
+    """Write `marl_eval_files(runs)` and `marl_eval.md` (what each file holds) into `out_dir`,
+    removing any `marl_eval.*.json` of an earlier report that is no longer one of them;
+    `-> {"marl_eval": marl_eval.json, "marl_eval.<set>": ..., "marl_eval_md": marl_eval.md}`."""
+    files = marl_eval_files(runs)
+    out: Dict[str, Path] = {}
+    for stale in [*out_dir.glob(MARL_EVAL_MORE.format("*")), out_dir / MARL_EVAL_FILE]:
+        if stale.name not in files:
+            stale.unlink(missing_ok=True)
+    for name, (data, _) in files.items():
+        path = out_dir / name
+        path.write_text(json.dumps(data, indent=1))
+        out["marl_eval" if name == MARL_EVAL_FILE else name[:-len(".json")]] = path
+    md = out_dir / MARL_EVAL_MD
+    md.write_text(marl_eval_section(files))
+    out["marl_eval_md"] = md
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> None:

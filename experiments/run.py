@@ -12,11 +12,14 @@ checkpoints, NaN stop, metrics.jsonl, TensorBoard), each in its own run director
 `<OUT>/<name>_<budget>/runs/`. After every chunk of iterations the current policy of every
 seed is scored by the deterministic policy (`imap_jax.evaluate`) on `EVAL_EPISODES` episodes:
 that is the learning curve, and its last point is the final score (MaMuJoCo: total episode
-reward; combat: win rate in %). After training, each seed's best policy (by those scores) plays
-10x `EVAL_EPISODES` episodes: marl-eval's absolute metric. After each (task, entry)
+reward; combat: win rate in %). The curve and each seed's best policy so far are kept in the run
+directory (`EvalLog`: eval.jsonl, eval_best.npz), so a resumed entry continues the same curve.
+After training, each seed's best policy (by those scores) plays 10x `EVAL_EPISODES` episodes:
+marl-eval's absolute metric. After each (task, entry)
 `results.json` is rewritten and `experiments/report.py` makes `table.md` (mean +- std, rliable
 IQM with 95% CI, the paper's numbers beside), `curves.png`, `boxes.png` and `marl_eval.json`
-(the layout of instadeepai/marl-eval, to compare with Mava and BenchMARL using its tools).
+(the layout of instadeepai/marl-eval, to compare with Mava and BenchMARL using its tools; one
+file per set its pipeline takes as it is, `marl_eval.md` says what each holds).
 Entries already in results.json are skipped, so a killed experiment continues where it stopped (`RESTART=true` starts over).
 Each row records `code`, the git commit that trained it (`+dirty` with uncommitted edits). Entries
 run in separate processes, each with its own OUT, go into one table with `python -m experiments.merge`.
@@ -169,49 +172,138 @@ def score_of(scores: Dict[str, np.ndarray], family: str) -> np.ndarray:
     return np.mean(scores["return"], axis=1)
 
 
+EVAL_FILE = "eval.jsonl"      # in a run directory: one line per evaluation of the learning curve
+BEST_FILE = "eval_best.npz"   # each seed's best actor so far (marl-eval's absolute metric), its score
+
+
+class EvalLog:
+    """The learning curve of one run directory, kept on disk so that a resumed run continues the
+    same curve: `eval.jsonl` holds one line per evaluation (iteration, env steps, per-seed score,
+    every episode's return and win), `eval_best.npz` each seed's best actor so far with its score
+    and iteration. The best file is written before the line, so every line on disk is accounted
+    for in it. `resume(upto)` keeps the lines up to the checkpoint a resume starts from (the later
+    ones are evaluated again as the run repeats those iterations, bitwise equal to an unbroken run).
+    """
+
+    def __init__(self, run_dir: Path):
+        self.path, self.best_path = Path(run_dir) / EVAL_FILE, Path(run_dir) / BEST_FILE
+        self.points: List[Dict[str, object]] = []
+        self.best: Dict[str, object] = {}
+
+    def clear(self) -> None:
+        """A fresh run: no curve yet."""
+        self.points, self.best = [], {}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text("")
+        self.best_path.unlink(missing_ok=True)
+
+    def resume(self, upto: int, actor_like) -> None:
+        """Read the curve back: the lines with iteration <= `upto` (a torn last line is dropped;
+        the file is rewritten with them) and the best actors (`actor_like()`: the actor pytree,
+        seed axis first, whose structure the best file's arrays fill)."""
+        self.points, self.best = [], {}
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    point = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if point["iteration"] <= upto:
+                    self.points.append(point)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text("".join(json.dumps(p) + "\n" for p in self.points))
+        tmp.replace(self.path)
+        if self.best_path.exists():
+            with np.load(self.best_path) as saved:
+                leaves = [saved[f"leaf_{i}"] for i in range(int(saved["num_leaves"]))]
+                treedef = jax.tree_util.tree_structure(actor_like())
+                self.best = {"actor": jax.tree_util.tree_unflatten(treedef, leaves),
+                             "score": saved["score"], "iteration": saved["iteration"]}
+
+    def has(self, iteration: int) -> bool:
+        return any(p["iteration"] == iteration for p in self.points)
+
+    def add(self, iteration: int, env_steps: int, scores: Dict[str, np.ndarray], score: np.ndarray,
+            actor) -> None:
+        """One evaluation: `scores` {"return": [S, E], "won": [S, E]}, `score` [S], `actor` the
+        seeds' actor parameters (host arrays)."""
+        if keep_best(self.best, actor, score, iteration):
+            leaves = jax.tree_util.tree_leaves(self.best["actor"])
+            tmp = self.best_path.with_name(self.best_path.name + ".tmp")
+            with open(tmp, "wb") as f:
+                np.savez(f, num_leaves=len(leaves), score=self.best["score"],
+                         iteration=self.best["iteration"], **{f"leaf_{i}": x for i, x in enumerate(leaves)})
+            tmp.replace(self.best_path)
+        point = {"iteration": int(iteration), "env_steps": int(env_steps),
+                 "score": [float(x) for x in score],
+                 **{k: np.asarray(v, np.float64).tolist() for k, v in scores.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(point) + "\n")
+        self.points.append(point)
+
+    @property
+    def steps(self) -> List[int]:
+        return [int(p["env_steps"]) for p in self.points]
+
+    def curves(self) -> np.ndarray:
+        """`[S, K]` per-seed score at every evaluation."""
+        return np.array([p["score"] for p in self.points], np.float64).reshape(len(self.points), -1).T
+
+    def episodes(self) -> List[Dict[str, np.ndarray]]:
+        """Per evaluation `{"return": [S, E], "won": [S, E] (combat)}`."""
+        return [{k: np.asarray(v) for k, v in p.items() if k not in ("iteration", "env_steps", "score")}
+                for p in self.points]
+
+
 def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
                 eval_episodes: int) -> List[Dict[str, object]]:
-    """Train every seed of one (task, entry); `-> one results row per seed`."""
+    """Train every seed of one (task, entry); `-> one results row per seed`. A run directory with
+    checkpoints is resumed, its learning curve and best policies read back from `EvalLog`."""
     from imap_jax import host
-    from imap_jax.checkpoint import METRICS_FILE, config_of
+    from imap_jax.checkpoint import CKPT_DIR, METRICS_FILE, Checkpointer, config_of
     from imap_jax.config import parse_overrides
-    from imap_jax.evaluate import make_evaluator
+    from imap_jax.evaluate import load_checkpoint, make_evaluator
     from imap_jax.train import Trainer
 
     config = parse_overrides([f"ENV={task}", *overrides])
     trainer = Trainer(config)   # only its env and policy, for the evaluator
     evaluator = jax.jit(jax.vmap(make_evaluator(trainer.env, trainer.policy, eval_episodes)))
     eval_keys = jax.random.split(jax.random.PRNGKey(config.seed + 1), config.seeds)
-    steps: List[int] = []
-    curve: List[np.ndarray] = []
-    episodes: List[Dict[str, np.ndarray]] = []   # per chunk: {"return": [S, E], "won": [S, E]}
-    best: Dict[str, object] = {}                 # each seed's best actor so far (marl-eval's absolute metric)
+    log = EvalLog(run_dir)
 
     def on_chunk(state, iteration):
         scores = jax.device_get(evaluator(state.params.actor, eval_keys))
-        steps.append(iteration * config.batch_size)
-        curve.append(score_of(scores, config.family))
-        episodes.append(scores)
-        keep_best(best, jax.device_get(state.params.actor), curve[-1])
+        log.add(iteration, iteration * config.batch_size, scores, score_of(scores, config.family),
+                jax.device_get(state.params.actor))
 
-    resume = (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir())
+    ckpt_dir, upto = run_dir / CKPT_DIR, None
+    if ckpt_dir.exists() and any(ckpt_dir.iterdir()):
+        ckpt = Checkpointer(ckpt_dir)
+        upto = ckpt.latest_step()   # None: only a torn write, nothing to resume from
+        ckpt.close()
+    resume = upto is not None
     if resume:
         print(f"  resuming {run_dir}", flush=True)
         config = config_of(run_dir)
+        log.resume(upto, lambda: jax.eval_shape(
+            jax.vmap(trainer.init), jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)).params.actor)
+        if not log.has(upto):   # killed between the checkpoint and its evaluation, or an older run dir
+            if not log.points and upto > min(config.chunk_iters, config.ckpt_every):
+                print(f"  note: {run_dir} has no {EVAL_FILE} from before the resume (older code): "
+                      f"its curve starts at iteration {upto}", flush=True)
+            _, _, state, iteration = load_checkpoint(run_dir)
+            on_chunk(state, iteration)
+    else:
+        log.clear()
     summary = host.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
     rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
     train_steps = [r["env_steps"] for r in rows]
     train_curve = np.array([[np.nan if v is None else v for v in r[host.RETURN_KEY + "_per_seed"]]
                             for r in rows]).T
-    if not curve:   # resumed a run that had already finished: score its final checkpoint
-        from imap_jax.evaluate import load_checkpoint
-
-        _, _, state, iteration = load_checkpoint(run_dir)
-        on_chunk(state, iteration)
-    curves = np.stack(curve, axis=1)
+    steps, curves = log.steps, log.curves()
     absolute_evaluator = jax.jit(jax.vmap(make_evaluator(trainer.env, trainer.policy,
                                                          ABSOLUTE_FACTOR * eval_episodes)))
-    absolute = jax.device_get(absolute_evaluator(best["actor"], jax.random.split(
+    absolute = jax.device_get(absolute_evaluator(log.best["actor"], jax.random.split(
         jax.random.PRNGKey(config.seed + 2), config.seeds)))
     out = []
     for s in range(config.seeds):
@@ -223,21 +315,27 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
             "train_return": [None if np.isnan(x) else float(x) for x in train_curve[s]],
             "wall_s": summary["wall_s"], "env_steps_per_s": summary["env_steps_per_s"],
             "run_dir": str(run_dir),
-            **episode_fields(episodes, absolute, s),
+            "absolute_step": int(log.best["iteration"][s]) * config.batch_size,
+            **episode_fields(log.episodes(), absolute, s),
         })
     return out
 
 
-def keep_best(best: Dict[str, object], actor, score: np.ndarray) -> None:
-    """Keep, per seed, the actor parameters (host arrays, leading seed axis) of its best score."""
+def keep_best(best: Dict[str, object], actor, score: np.ndarray, iteration: Optional[int] = None) -> bool:
+    """Keep, per seed, the actor parameters (host arrays, leading seed axis) of its best score
+    (and the iteration it came from, `best["iteration"]`); `-> whether any seed's best changed`."""
+    score = np.asarray(score, np.float64)
+    it = np.full(score.shape, -1 if iteration is None else int(iteration), np.int64)
     if not best:
-        best["actor"], best["score"] = actor, np.asarray(score, np.float64)
-        return
-    better = np.asarray(score) > best["score"]
+        best["actor"], best["score"], best["iteration"] = actor, score, it
+        return True
+    better = score > best["score"]
     best["actor"] = jax.tree_util.tree_map(
         lambda new, old: np.where(better.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old),
         actor, best["actor"])
     best["score"] = np.where(better, score, best["score"])
+    best["iteration"] = np.where(better, it, best["iteration"])
+    return bool(better.any())
 
 
 def episode_fields(episodes: Sequence[Dict[str, np.ndarray]], absolute: Dict[str, np.ndarray],
@@ -303,7 +401,7 @@ def write_results(path: Path, experiment: Experiment, opts, command: str, runs) 
 
 def write_results_file(path: Path, results: Dict[str, object]) -> None:
     """Write `results` to `path` atomically, then the report beside it (table.md with the
-    paper's numbers appended, curves.png, boxes.png, marl_eval.json)."""
+    paper's numbers appended, curves.png, boxes.png, the marl-eval files)."""
     runs = results["runs"]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1))

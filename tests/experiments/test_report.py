@@ -101,8 +101,8 @@ def test_marl_eval_layout_with_per_episode_scores_and_from_older_results(tmp_pat
               "curve": [25.0, 50.0], "eval_returns": [[1.0, 2.0], [3.0, 4.0]],
               "eval_won": [[0.0, 1.0], [1.0, 1.0]], "absolute_returns": [4.0] * 20,
               "absolute_won": [1.0] * 15 + [0.0] * 5}]
-    runs += [{"env": "swimmer_2x1", "algo": "imap", "seed": 0, "final": 7.0, "steps": [64, 128],
-              "curve": [6.0, 7.0]}]        # an older results file: no per-episode scores
+    runs += [{"env": "swimmer_2x1", "algo": "imap", "seed": s, "final": 7.0, "steps": [64, 128],
+              "curve": [6.0, 7.0]} for s in (0, 1)]       # an older results file: no per-episode scores
     path = tmp_path / "results.json"
     path.write_text(json.dumps({"experiment": "demo", "runs": runs}))
     data = json.loads(report.write_report(path, reps=50)["marl_eval"].read_text())
@@ -113,8 +113,9 @@ def test_marl_eval_layout_with_per_episode_scores_and_from_older_results(tmp_pat
     assert cheetah["seed_0"]["step_1"] == {"step_count": 128, "episode_return": [1.0, 3.0]}
     assert len(cheetah["seed_0"]["absolute_metrics"]["episode_return"]) == 20
     combat = data["combat_grid"]["protoss_5_vs_5"]["imap"]["seed_0"]
-    assert combat["step_0"] == {"step_count": 64, "episode_return": [1.0, 2.0], "win_rate": [50.0]}
-    assert combat["absolute_metrics"]["win_rate"] == [75.0]
+    # win rates in marl-eval's [0, 1] (results.json, table.md and the plots keep %)
+    assert combat["step_0"] == {"step_count": 64, "episode_return": [1.0, 2.0], "win_rate": [0.5]}
+    assert combat["absolute_metrics"]["win_rate"] == [0.75]
     assert data["mamujoco"]["swimmer_2x1"]["imap"]["seed_0"]["absolute_metrics"] == {"episode_return": [7.0]}
 
 

@@ -69,3 +69,82 @@ def test_keep_best_keeps_each_seeds_best_actor_and_episode_fields():
     fields = run.episode_fields(episodes, absolute, 1)
     assert fields == {"eval_returns": [[3.0, 4.0]], "absolute_returns": [4.0, 5.0, 6.0, 7.0],
                       "eval_won": [[1.0, 1.0]], "absolute_won": [1.0, 1.0, 1.0, 1.0]}
+
+
+def test_eval_log_resumes_the_curve_and_the_best_actors_up_to_the_checkpoint(tmp_path):
+    def actor(v):   # 2 seeds
+        return {"w": np.full((2, 3), v), "b": np.full((2,), v)}
+
+    log = run.EvalLog(tmp_path)
+    log.clear()
+    for it, score in ((1, [1.0, 5.0]), (2, [3.0, 2.0]), (3, [4.0, 9.0])):
+        scores = {"return": np.full((2, 2), it, np.float64), "won": np.zeros((2, 2))}
+        log.add(it, 10 * it, scores, np.array(score), actor(float(it)))
+    (tmp_path / run.EVAL_FILE).write_text((tmp_path / run.EVAL_FILE).read_text() + '{"iteration": 4, "env')
+    again = run.EvalLog(tmp_path)
+    again.resume(2, lambda: actor(0.0))      # the checkpoint the resume starts from: iteration 2
+    assert again.steps == [10, 20] and again.has(2) and not again.has(3)
+    np.testing.assert_array_equal(again.curves(), [[1.0, 3.0], [5.0, 2.0]])
+    assert [e["return"].shape for e in again.episodes()] == [(2, 2), (2, 2)]
+    assert [p["iteration"] for p in map(json.loads, (tmp_path / run.EVAL_FILE).read_text().splitlines())] == [1, 2]
+    # the best file holds every line written (iteration 3 included: the resumed run repeats it bitwise)
+    np.testing.assert_array_equal(again.best["score"], [4.0, 9.0])
+    np.testing.assert_array_equal(again.best["iteration"], [3, 3])
+    np.testing.assert_array_equal(again.best["actor"]["w"], np.full((2, 3), 3.0))
+    run.EvalLog(tmp_path).clear()            # a fresh run in the same folder starts an empty curve
+    assert (tmp_path / run.EVAL_FILE).read_text() == "" and not (tmp_path / run.BEST_FILE).exists()
+
+
+TOY = ["ALGO=sparse_mappo", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32", "EPOCHS=1", "HIDDEN=16",
+       "ENV_EPISODE_LENGTH=8", "CHUNK_ITERS=1", "CKPT_EVERY=2", "CKPT_KEEP=3", "SEEDS=2", "TOTAL_STEPS=256"]
+
+
+class Killed(Exception):
+    """Stands in for the process dying."""
+
+
+@pytest.mark.slow
+def test_a_killed_and_resumed_entry_keeps_every_evaluation_step(tmp_path, monkeypatch):
+    """The evaluation curve survives a kill (issue 28): killed after evaluating iteration 3 (the
+    last checkpoint is 2), the resumed cell has the 4 evaluation steps of an unbroken run, the
+    repeated point equal to the first one; killed between the last checkpoint and its
+    evaluation, the checkpoint is evaluated on resume. One compiled runner for every call."""
+    import functools
+
+    from imap_jax import host
+    from imap_jax.config import parse_overrides
+
+    runner = host.Runner(parse_overrides(["ENV=toy_continuous", *TOY]))
+    real_run = host.run
+
+    def run_killed_after(iteration, before_eval=False):
+        def patched(*args, on_chunk, **kwargs):
+            def chunk(state, done):
+                if done == iteration and before_eval:
+                    raise Killed
+                on_chunk(state, done)
+                if done == iteration:
+                    raise Killed
+            return real_run(*args, on_chunk=chunk, runner=runner, **kwargs)
+        return patched
+
+    run_dir = tmp_path / "toy"
+    monkeypatch.setattr(host, "run", run_killed_after(3))
+    with pytest.raises(Killed):
+        run.train_entry("toy_continuous", "sparse_mappo", TOY, run_dir, 2)
+    before = [json.loads(line) for line in (run_dir / run.EVAL_FILE).read_text().splitlines()]
+    assert [p["iteration"] for p in before] == [1, 2, 3]
+    monkeypatch.setattr(host, "run", functools.partial(real_run, runner=runner))
+    rows = run.train_entry("toy_continuous", "sparse_mappo", TOY, run_dir, 2)
+    assert [r["steps"] for r in rows] == [[64, 128, 192, 256]] * 2
+    after = [json.loads(line) for line in (run_dir / run.EVAL_FILE).read_text().splitlines()]
+    assert after[:3] == before                                # the repeated iteration 3 is bitwise the same
+    assert all(len(r["eval_returns"]) == 4 and len(r["absolute_returns"]) == 20 for r in rows)
+    assert all(r["absolute_step"] in r["steps"] for r in rows)
+    # killed after the final checkpoint, before its evaluation: the resume evaluates it
+    lines = (run_dir / run.EVAL_FILE).read_text().splitlines()
+    (run_dir / run.EVAL_FILE).write_text("\n".join(lines[:3]) + "\n")
+    again = run.train_entry("toy_continuous", "sparse_mappo", TOY, run_dir, 2)
+    for a, b in zip(rows, again):
+        for key in ("steps", "curve", "final", "eval_returns", "absolute_returns", "absolute_step"):
+            assert a[key] == b[key], key
