@@ -5,6 +5,7 @@ rating digit read from the logprobs, one prompt per episode; how well it judges 
 experiments/results/judges_gemma/, not asserted here."""
 import numpy as np
 import pytest
+from combat_episodes import episode
 
 from envs.combat import features as combat_features
 from experiments import local_llm
@@ -15,15 +16,6 @@ from imap_jax.judges.llm_prompt import ScenarioInfo
 pytestmark = pytest.mark.llm
 
 SCENARIO = ScenarioInfo.from_name("terran_2_vs_2")
-
-
-def episode(ally_health, enemy_health, steps):
-    ally_health, enemy_health = np.asarray(ally_health), np.asarray(enemy_health)
-    return np.concatenate([
-        (0, 1), ally_health, (0, 0), (0, 1), enemy_health, (0, 0),
-        [(ally_health == 0).sum(), (enemy_health == 0).sum(), steps,
-         float((ally_health == 0).all() and not (enemy_health == 0).all()),
-         float((enemy_health == 0).all())]]).astype(np.float32)
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@ PyPI wheels, CPU). A 135M model cannot judge battles: this tests the protocol (H
 pre-fill, logprob parsing, probabilities, order swap, cache), not the wisdom."""
 import numpy as np
 import pytest
+from combat_episodes import episode
 
 from envs.combat import features as combat_features
 from experiments.local_llm import LocalLlamaServer, smollm2_gguf_path
@@ -14,15 +15,6 @@ pytestmark = pytest.mark.llm
 
 SCENARIO = ScenarioInfo("terran_2_vs_2", "terran", 2, 2, combat_features.RACE_UNITS["terran"])
 MODEL = "smollm2-135m"
-
-
-def episode(ally_health, enemy_health, steps):
-    ally_health, enemy_health = np.asarray(ally_health), np.asarray(enemy_health)
-    return np.concatenate([
-        (0, 1), ally_health, (0, 0), (0, 1), enemy_health, (0, 0),
-        [(ally_health == 0).sum(), (enemy_health == 0).sum(), steps,
-         float((ally_health == 0).all() and not (enemy_health == 0).all()),
-         float((enemy_health == 0).all())]]).astype(np.float32)
 
 
 GOOD = episode((0.9, 0.8), (0.0, 0.0), 30)
