@@ -10,8 +10,9 @@ batch. `beta` is the config's `BETA`, the same temperature as IPL's Extreme-V st
 minimiser `V_tot = beta log E_a exp(Q_tot / beta)` makes `pi ∝ mu exp((Q_tot - V_tot) / beta)` the
 policy this loss fits. Not in the paper: `AWBC_BETA` gives the weights a temperature of their
 own (None = BETA), and `AWBC_NORM=true` divides `Q_tot - V_tot` by its std over the rollout
-batch first, so the temperature is in units of the batch's spread. As in IQL / OMIGA the weight is clipped above (`MAX_WEIGHT`), computed as
-`exp(min(z, log MAX_WEIGHT))` so it never overflows, and carries no gradient.
+batch first, so the temperature is in units of the batch's spread. As in IQL / OMIGA the weight
+is clipped above (`MAX_WEIGHT`), computed as `exp(min(z, log MAX_WEIGHT))` so it never
+overflows, and carries no gradient.
 
 Minimised (same shape conventions as `ppo.ppo_actor_loss`):
 
