@@ -24,8 +24,10 @@ $(STAMP): requirements/lock.txt requirements/nodeps.txt pyproject.toml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# two xdist workers, one file each at a time; the 25 slowest tests listed at the end (tests/conftest.py
+# shares one XLA compilation cache between the workers and every subprocess)
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not ray_cluster" tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 -m "not ray_cluster" tests
 
 # the real local-Ray test of experiments.run CLUSTER=ray (starts and stops its own Ray head)
 test-ray: $(STAMP)

@@ -1,15 +1,15 @@
 """Every variant, two jitted iterations on the combat grid: one scenario per race, and between
 them every size (5 vs 5, 10 vs 10, 10 vs 11 with SMACv2's extra enemy), a Latin square over the
-nine scenarios rather than all nine, because each scenario is a separate compile per variant.
+nine scenarios rather than all nine, because each scenario is a separate compile per variant; all
+variants on protoss_5_vs_5, IMAP and a round-robin share of the other sparse-reward variants on the
+other two (variant_runs.variants_for).
 Episodes are cut at 4 steps, so (almost) every game is an undecided 0 vs 0 and the rule judge
 would label nothing: the feature judge labels the pairs here (as recommended early on combat)."""
 import pytest
 
 import envs
-from imap_jax import algorithms
-from variant_runs import DENSE_REWARD_TASKS, check_variant_run, run_every_variant, variants_for
-
-SCENARIOS = ["protoss_5_vs_5", "terran_10_vs_10", "zerg_10_vs_11"]
+from variant_runs import COMBAT_SCENARIOS as SCENARIOS
+from variant_runs import DENSE_REWARD_TASKS, check_coverage, check_variant_run, run_every_variant
 
 
 def test_the_scenarios_cover_every_race_and_size():
@@ -20,7 +20,8 @@ def test_the_scenarios_cover_every_race_and_size():
     assert {s.split("_", 1)[0] for s in SCENARIOS} == races
     assert {s.split("_", 1)[1] for s in SCENARIOS} == sizes
     # the dense-reward variants run on one scenario here (variant_runs.DENSE_REWARD_TASKS)
-    assert DENSE_REWARD_TASKS[1] in SCENARIOS and set(variants_for(DENSE_REWARD_TASKS[1])) == set(algorithms.VARIANTS)
+    assert SCENARIOS[0] == DENSE_REWARD_TASKS[1] == "protoss_5_vs_5"
+    check_coverage(SCENARIOS)
 
 
 @pytest.mark.parametrize("env_name", SCENARIOS)

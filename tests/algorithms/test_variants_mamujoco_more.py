@@ -1,4 +1,5 @@
-"""Every variant, two jitted iterations on the MaMuJoCo tasks test_variants_mamujoco.py leaves out."""
+"""Two jitted iterations on the MaMuJoCo tasks test_variants_mamujoco.py leaves out: IMAP and its
+round-robin share of the other sparse-reward variants on each (variant_runs.variants_for)."""
 import pytest
 
 from variant_runs import MAMUJOCO_MORE, check_variant_run, run_every_variant

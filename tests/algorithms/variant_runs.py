@@ -1,4 +1,4 @@
-"""Every registered variant, a few jitted iterations on one real task, with one compiled rollout.
+"""Every registered variant, a few jitted iterations on real tasks, with one compiled rollout per task.
 
 Shared by test_variants_mamujoco.py, test_variants_mamujoco_more.py and test_variants_combat.py
 (separate files so that pytest-xdist's `--dist loadfile` spreads them over its workers; the
@@ -23,17 +23,49 @@ from imap_jax.train import Trainer
 TINY = ["NUM_ENVS=2", "ROLLOUT_LEN=8", "MINIBATCH_SIZE=8", "EPOCHS=2", "HIDDEN=8", "RM_HIDDEN=8",
         "RM_STEPS=2", "RM_PAIRS=2", "ENV_EPISODE_LENGTH=4", "TOTAL_STEPS=32"]
 ITERS = 2
-MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1", "reacher_2x1"]     # the tasks of test_variants_mamujoco_more.py
-# Variants trained on the env's dense reward (dense_mappo, the upper bound that is not one of the
-# paper's methods) need a second compiled rollout per task, the most expensive program here; they
-# run on one MaMuJoCo task and one combat scenario, every other variant on every task.
-DENSE_REWARD_TASKS = ("halfcheetah_2x3", "protoss_5_vs_5")
+MAMUJOCO_TASKS = ["halfcheetah_2x3", "hopper_3x1"]                   # test_variants_mamujoco.py
+MAMUJOCO_MORE = ["halfcheetah_6x1", "swimmer_2x1", "reacher_2x1"]     # test_variants_mamujoco_more.py
+COMBAT_SCENARIOS = ["protoss_5_vs_5", "terran_10_vs_10", "zerg_10_vs_11"]   # test_variants_combat.py
+FAMILY_TASKS = {"mamujoco": MAMUJOCO_TASKS + MAMUJOCO_MORE, "combat": COMBAT_SCENARIOS}
+# The first task of each family runs every variant, the dense-reward ones included (they need a
+# second compiled rollout per task, the most expensive program here: dense_mappo, the upper bound
+# that is not one of the paper's methods, runs there only). Every other task runs IMAP and a share
+# of the other sparse-reward variants, dealt round-robin, so that every sparse variant trains on at
+# least two tasks of each family and every task on at least two variants: a variant's update
+# depends on the task only through its shapes (agents, observation and action sizes, discrete or
+# continuous), and each variant's own learn step is the one compile per (task, variant) that counts.
+DENSE_REWARD_TASKS = tuple(tasks[0] for tasks in FAMILY_TASKS.values())   # halfcheetah_2x3, protoss_5_vs_5
+ON_EVERY_TASK = "imap"
 
 
 def variants_for(env_name: str):
-    """The registered variants that run on `env_name` (all but dense-reward ones off DENSE_REWARD_TASKS)."""
-    return [name for name, v in algorithms.VARIANTS.items()
-            if v.env_reward != "dense" or env_name in DENSE_REWARD_TASKS]
+    """The registered variants that train on `env_name` (the deal above; unknown tasks: every
+    sparse-reward variant)."""
+    every = list(algorithms.VARIANTS)
+    if env_name in DENSE_REWARD_TASKS:
+        return every
+    sparse = [n for n in every if algorithms.VARIANTS[n].env_reward != "dense"]
+    tasks = next((t for t in FAMILY_TASKS.values() if env_name in t), None)
+    if tasks is None:
+        return sparse
+    others, rest = tasks[1:], [n for n in sparse if n != ON_EVERY_TASK]
+    dealt = [n for i, n in enumerate(rest) if others[i % len(others)] == env_name]
+    return [ON_EVERY_TASK] + dealt
+
+
+def check_coverage(tasks):
+    """The deal of `variants_for` over one family's `tasks`: every variant on the first, every
+    sparse-reward variant on >= 2, IMAP on all, >= 2 variants on each, dense-reward ones on the first only."""
+    assert set(variants_for(tasks[0])) == set(algorithms.VARIANTS)
+    sparse = [n for n, v in algorithms.VARIANTS.items() if v.env_reward == "sparse"]
+    assert {"imap", "imap_ga", "sparse_mappo", "sl_mappo", "online_ipl"} <= set(sparse)
+    for name in sparse:
+        assert sum(name in variants_for(t) for t in tasks) >= 2, name
+    assert all(ON_EVERY_TASK in variants_for(t) and len(variants_for(t)) >= 2 for t in tasks)
+    dense = [n for n, v in algorithms.VARIANTS.items() if v.env_reward == "dense"]
+    assert all(n not in variants_for(t) for n in dense for t in tasks[1:])
+
+
 # Metrics that are NaN by design when no episode finished in an iteration.
 MAY_BE_NAN = ("train/episode_return", "train/episode_length")
 
