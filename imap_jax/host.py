@@ -227,10 +227,24 @@ class _TensorBoard:
         self.writer.close()
 
 
-def _chunk_length(config: Config, done: int) -> int:
+def chunk_length(config: Config, done: int) -> int:
     """Iterations of the next chunk: at most CHUNK_ITERS, ending on a CKPT_EVERY boundary."""
     to_ckpt = config.ckpt_every - done % config.ckpt_every
     return min(config.chunk_iters, config.num_iterations - done, to_ckpt)
+
+
+def chunks(runner, state, done: int = 0):
+    """The one chunk driver of `run` and `imap_jax.sweep.run`: from iteration `done` to the
+    config's NUM_ITERATIONS, one compiled call of `runner.run_iterations` per chunk of
+    `chunk_length` iterations. Yields `(state, metrics, done, n)` after each chunk: the new state,
+    its metrics (still on the device; leaves `[seeds, n]`), the iterations done before the chunk
+    and the chunk's length."""
+    config = runner.config
+    while done < config.num_iterations:
+        n = chunk_length(config, done)
+        state, metrics = runner.run_iterations(state, n)
+        yield state, metrics, done, n
+        done += n
 
 
 def default_mesh(num_seeds: int):
@@ -331,12 +345,10 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     start = time.time()
     try:
         with open(metrics_path if primary else os.devnull, "a") as log:
-            while done < config.num_iterations:
-                n = _chunk_length(config, done)
-                state, metrics = runner.run_iterations(state, n)
+            for state, metrics, first, n in chunks(runner, state, done):
                 metrics = fetch(metrics)
                 for j in range(n):
-                    it = done + j + 1
+                    it = first + j + 1
                     row = _row(metrics, j, it, steps_per_iter, time_offset + time.time() - start)
                     log.write(json.dumps(row) + "\n")
                     tb.write(row)
@@ -346,7 +358,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
                     if row[RETURN_KEY] is not None:
                         curve.append((row["env_steps"], row[RETURN_KEY]))
                 log.flush()
-                done += n
+                done = first + n
                 if done % config.ckpt_every == 0 or done == config.num_iterations:
                     host_state = fetch(state)   # every seed, on every process (orbax: all take part)
                     ckpt.save(done, host_state, meta={"iteration": done, "config": config.to_dict()})

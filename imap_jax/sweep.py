@@ -185,7 +185,7 @@ def run(config: Config, points: List[Dict[str, float]], run_dir: Optional[Path] 
 
     from imap_jax.checkpoint import save_actor, write_json_atomic
     from imap_jax.checkpoint import CONFIG_FILE, METRICS_FILE
-    from imap_jax.host import _chunk_length
+    from imap_jax.host import chunks
 
     stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime())
     run_dir = Path(run_dir or Path(config.out_dir) / f"sweep_{config.env}_{config.algo}_{stamp}")
@@ -200,20 +200,18 @@ def run(config: Config, points: List[Dict[str, float]], run_dir: Optional[Path] 
                disable=not progress, desc=f"sweep {config.env} {config.algo} x{runner.num_slots}")
     try:
         with open(run_dir / METRICS_FILE, "w") as log:
-            while done < config.num_iterations:
-                n = _chunk_length(config, done)
-                state, metrics = runner.run_iterations(state, n)
+            for state, metrics, first, n in chunks(runner, state):
                 metrics = jax.device_get(metrics)
                 returns.append(np.asarray(metrics[RETURN_KEY], np.float64))
                 finite.append(np.asarray(metrics[FINITE_KEY]))
                 for j in range(n):
                     col = metrics[RETURN_KEY][:, j]
-                    log.write(json.dumps({"iteration": done + j + 1,
-                                          "env_steps": (done + j + 1) * config.batch_size,
+                    log.write(json.dumps({"iteration": first + j + 1,
+                                          "env_steps": (first + j + 1) * config.batch_size,
                                           RETURN_KEY + "_per_slot": [None if np.isnan(x) else float(x) for x in col],
                                           "finite_per_slot": [float(x) for x in metrics[FINITE_KEY][:, j]]}) + "\n")
                 log.flush()
-                done += n
+                done = first + n
                 bar.update(n * config.batch_size)
     finally:
         bar.close()
