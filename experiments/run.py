@@ -116,7 +116,8 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                "Q4: IMAP's local streams (exact / paper delta, per-agent normalisation) vs IMAP-GA"),
     Experiment("sparse_fall", ("halfcheetah_2x3",),
                (SPARSE_MAPPO, ("sparse_mappo_stagger", SPARSE_MAPPO[1] + ("STAGGER=true",)),
-                ("sparse_mappo_adv_norm_none", SPARSE_MAPPO[1] + ("ADV_NORM=none",))),
+                ("sparse_mappo_adv_norm_none", SPARSE_MAPPO[1] + ("ADV_NORM=none",)),
+                ("sparse_mappo_ent0", SPARSE_MAPPO[1] + ("ENT_COEF=0",))),
                "Q5: why SparseMAPPO ends below its initial policy on halfcheetah"),
 )}
 
