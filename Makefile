@@ -12,7 +12,7 @@ STAMP := $(VENV)/.stamp
 export XLA_PYTHON_CLIENT_PREALLOCATE ?= false
 OVERRIDES := $(MAKEOVERRIDES)
 
-.PHONY: venv test test-ray train sweep eval bench-envs bench-combat bench-train exp-mamujoco exp-combat exp-ablation exp-judges clean
+.PHONY: venv test test-long test-ray train sweep eval bench-envs bench-combat bench-train exp-mamujoco exp-combat exp-ablation exp-judges clean
 
 venv: $(STAMP)
 
@@ -27,7 +27,11 @@ $(STAMP): requirements/lock.txt requirements/nodeps.txt pyproject.toml
 # two xdist workers, one file each at a time; the 25 slowest tests listed at the end (tests/conftest.py
 # shares one XLA compilation cache between the workers and every subprocess)
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 -m "not ray_cluster" tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 -m "not ray_cluster and not long" tests
+
+# what make test leaves out: Ant's known MJX failure (a strict xfail) and the jax-pin hang guard
+test-long: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadfile -m long tests
 
 # the real local-Ray test of experiments.run CLUSTER=ray (starts and stops its own Ray head)
 test-ray: $(STAMP)

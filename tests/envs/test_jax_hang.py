@@ -2,12 +2,16 @@
 
 With jax/jaxlib 0.10.x, `jax.jit(jax.vmap(mjx.step))` over >= ~824 HalfCheetah envs hangs after a
 few calls (batched LAPACK Cholesky on the CPU thread pool). The check runs in a subprocess with
-a timeout so that an upgrade that brings the hang back fails loudly instead of hanging CI.
+a timeout so that an upgrade that brings the hang back fails loudly instead of hanging CI. A guard
+of the pinned stack, not of the code (~1.5 min on 2 cores): in `make test-long`, which .ci/run
+runs after make test.
 """
 import os
 import subprocess
 import sys
 import textwrap
+
+import pytest
 
 NUM_ENVS = 1024
 CALLS = 40
@@ -36,6 +40,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.long
 def test_vmapped_mjx_step_over_1024_envs_does_not_hang():
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ, JAX_PLATFORMS="cpu")

@@ -119,7 +119,13 @@ def native_trajectory(name, steps=STEPS, seed=0):
 MJX_KNOWN_FAILURES = {"ant_2x4": "Ant MJX one step: obs p99 0.15 off mamujoco_v1, not diagnosed"}
 
 
-@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
+# The MJX one steps of the known failures (Ant's MJX compile is the longest here, ~2 min on 2 cores)
+# run in `make test-long` (.ci/run runs it after make test), the rest in make test
+MJX_ONE_STEP_PARAMS = [pytest.param(n, marks=pytest.mark.long) if n in MJX_KNOWN_FAILURES else n
+                       for n in ONE_STEP_TASKS]
+
+
+@pytest.fixture(scope="module", params=MJX_ONE_STEP_PARAMS)
 def one_step(request):
     """Our faithful env's one step from each reference state, beside the reference."""
     env, rec = native_trajectory(request.param)
