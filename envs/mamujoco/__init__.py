@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from typing import Dict, Tuple
 
+import envs as _registry
 from envs.core import Option, check_overrides, unknown_name
 from envs.mamujoco.env import (DEFAULT_PHYSICS, PHYSICS_CHOICES, PHYSICS_PRESETS, REWARD_MODES,  # noqa: F401
                                MaMuJoCoEnv, resolve_physics)
@@ -22,14 +23,8 @@ from envs.mamujoco.tasks import TASKS
 NAMES: Tuple[str, ...] = tuple(
     f"{robot}_{partition}" for robot, task in TASKS.items() for partition in task.graph.partitions
 )
-ALIASES: Dict[str, str] = {
-    "halfcheetah": "halfcheetah_2x3",
-    "hopper": "hopper_3x1",
-    "swimmer": "swimmer_2x1",
-    "reacher": "reacher_2x1",
-    "walker2d": "walker2d_2x3",
-    "ant": "ant_2x4",
-}
+# the short names are written once, in the registry (envs.ALIASES, which needs no heavy import)
+ALIASES: Dict[str, str] = {alias: name for alias, name in _registry.ALIASES.items() if name in NAMES}
 # the options of `make` (envs.core.Option); episode_length None = the task's own (-v5: 1000)
 OPTIONS: Dict[str, Option] = {
     "agent_obsk": Option("whole", low=0),

@@ -244,6 +244,9 @@ def test_unknown_options_fail():
 def test_aliases_and_registry():
     assert envs.make("halfcheetah").name == "halfcheetah_2x3"
     assert set(mamujoco.NAMES) == set(n for n in envs.names() if envs.family_of(n) == "envs.mamujoco")
+    assert mamujoco.ALIASES == {"halfcheetah": "halfcheetah_2x3", "hopper": "hopper_3x1", "swimmer": "swimmer_2x1",
+                                "reacher": "reacher_2x1", "walker2d": "walker2d_2x3", "ant": "ant_2x4"}
+    assert all(envs.make(alias).name == name for alias, name in (("ant", "ant_2x4"), ("walker2d", "walker2d_2x3")))
 
 
 def test_physics_auto_is_native_on_cpu_and_mjx_elsewhere():
