@@ -38,13 +38,17 @@ DENSE_REWARD_TASKS = tuple(tasks[0] for tasks in FAMILY_TASKS.values())   # half
 ON_EVERY_TASK = "imap"
 
 
+def _dealt_variants():
+    """The variants `variants_for` deals over a family's tasks (all but the dense-reward ones)."""
+    return [n for n, v in algorithms.VARIANTS.items() if v.env_reward != "dense"]
+
+
 def variants_for(env_name: str):
     """The registered variants that train on `env_name` (the deal above; unknown tasks: every
     sparse-reward variant)."""
-    every = list(algorithms.VARIANTS)
     if env_name in DENSE_REWARD_TASKS:
-        return every
-    sparse = [n for n in every if algorithms.VARIANTS[n].env_reward != "dense"]
+        return list(algorithms.VARIANTS)
+    sparse = _dealt_variants()
     tasks = next((t for t in FAMILY_TASKS.values() if env_name in t), None)
     if tasks is None:
         return sparse
@@ -57,12 +61,12 @@ def check_coverage(tasks):
     """The deal of `variants_for` over one family's `tasks`: every variant on the first, every
     sparse-reward variant on >= 2, IMAP on all, >= 2 variants on each, dense-reward ones on the first only."""
     assert set(variants_for(tasks[0])) == set(algorithms.VARIANTS)
-    sparse = [n for n, v in algorithms.VARIANTS.items() if v.env_reward == "sparse"]
+    sparse = _dealt_variants()
     assert {"imap", "imap_ga", "sparse_mappo", "sl_mappo", "online_ipl"} <= set(sparse)
     for name in sparse:
         assert sum(name in variants_for(t) for t in tasks) >= 2, name
     assert all(ON_EVERY_TASK in variants_for(t) and len(variants_for(t)) >= 2 for t in tasks)
-    dense = [n for n, v in algorithms.VARIANTS.items() if v.env_reward == "dense"]
+    dense = set(algorithms.VARIANTS) - set(sparse)
     assert all(n not in variants_for(t) for n in dense for t in tasks[1:])
 
 
