@@ -16,13 +16,15 @@ checkpoint intact.
     ckpt = Checkpointer(run_dir / "checkpoints", keep=3)
     ckpt.save(iteration, state, meta={"config": config.to_dict()})
     state, meta = ckpt.restore_latest(like=state)   # None if there is none
+    # a run folder of older code: the same leaves grouped as it wrote them (train.older_layouts)
+    state, meta = ckpt.restore_latest(like=state, older=older_layouts(state))
 """
 from __future__ import annotations
 
 import json
 import os
 from pathlib import Path
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
@@ -94,33 +96,37 @@ class Checkpointer:
     def latest_step(self) -> Optional[int]:
         return self._manager.latest_step()
 
-    def restore(self, step: int, like: Any) -> Tuple[Any, Dict[str, Any]]:
-        """Restore checkpoint `step` into the structure, shapes and dtypes of `like`."""
-        abstract = jax.tree_util.tree_map(
-            lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), jax.device_get(like)
-        )
-        try:
-            out = self._manager.restore(
-                int(step),
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-                ),
+    def restore(self, step: int, like: Any, older: Sequence[Any] = ()) -> Tuple[Any, Dict[str, Any]]:
+        """Restore checkpoint `step` into the structure, shapes and dtypes of `like`, or of the
+        first of `older` (the same leaves grouped as older code wrote them, e.g.
+        `train.older_layouts`) that matches; the state comes back in the structure it matched."""
+        for layout in (like, *older):
+            abstract = jax.tree_util.tree_map(
+                lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), jax.device_get(layout)
             )
-        except ValueError as err:
-            if "tree structures do not match" not in str(err):
-                raise
-            raise ResumeError(
-                f"checkpoint {self.directory / str(step)} holds a state of another structure than "
-                f"this code's (a TrainState field added or removed since it was written, e.g. "
-                f"TrainState.labelled); resume it with the code that wrote it") from None
-        return out["state"], dict(out["meta"])
+            try:
+                out = self._manager.restore(
+                    int(step),
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                    ),
+                )
+            except ValueError as err:
+                if "tree structures do not match" not in str(err):
+                    raise
+                continue
+            return out["state"], dict(out["meta"])
+        raise ResumeError(
+            f"checkpoint {self.directory / str(step)} holds a state of another structure than "
+            f"this code's (a TrainState field added or removed since it was written); resume it "
+            f"with the code that wrote it")
 
-    def restore_latest(self, like: Any) -> Optional[Tuple[Any, Dict[str, Any]]]:
+    def restore_latest(self, like: Any, older: Sequence[Any] = ()) -> Optional[Tuple[Any, Dict[str, Any]]]:
         """The newest checkpoint as `(state, meta)`, or None when the directory has none."""
         step = self.latest_step()
         if step is None:
             return None
-        return self.restore(step, like)
+        return self.restore(step, like, older)
 
     def close(self) -> None:
         self._manager.close()

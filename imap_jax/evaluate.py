@@ -89,7 +89,7 @@ def make_evaluator(env, policy, episodes: int):
 
 def load_checkpoint(run_dir: Path, step: Optional[int] = None):
     """`-> (config, trainer, TrainState with a leading seed axis, iteration)` of a run dir."""
-    from imap_jax.train import Trainer
+    from imap_jax.train import Trainer, older_layouts
 
     config = config_of(run_dir)
     trainer = Trainer(config)
@@ -101,7 +101,7 @@ def load_checkpoint(run_dir: Path, step: Optional[int] = None):
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise ResumeError(f"{run_dir} has no checkpoint to evaluate.")
-        state, _ = ckpt.restore(step, like)
+        state, _ = ckpt.restore(step, like, older_layouts(like))
     finally:
         ckpt.close()
     state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), jax.tree_util.tree_leaves(state))

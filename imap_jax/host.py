@@ -52,7 +52,7 @@ from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this m
 )
 from imap_jax.config import Config, ConfigError
 from imap_jax.keys import missing_extra
-from imap_jax.train import FINITE_KEY, LOSS_MARK, RETURN_KEY, Trainer, TrainState
+from imap_jax.train import FINITE_KEY, LOSS_MARK, RETURN_KEY, Trainer, TrainState, older_layouts
 
 
 def _to_json(value):
@@ -78,8 +78,9 @@ def _host_labels(trainer: Trainer, state: TrainState, pairs):
     shape = ret_a.shape
     flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
     inputs = [flat(x) for x in (feats_a, feats_b, ret_a, ret_b)]
-    if trainer.uses_pref_buffer:   # with P, only usable pairs go to the judge (each labelled once)
-        keep = np.asarray(jax.device_get(pairs.usable)).reshape(-1)
+    asked = trainer.prefs.to_label(pairs)   # with P, only usable pairs go to the judge (each labelled once)
+    if asked is not None:
+        keep = np.asarray(jax.device_get(asked)).reshape(-1)
         p, valid = np.full(keep.shape, 0.5, np.float32), np.zeros(keep.shape, bool)
         if keep.any():
             p_kept, valid_kept = _judge_call(trainer, [x[keep] for x in inputs])
@@ -319,7 +320,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
     if resume:
         # the structure, shapes and dtypes to restore into (host zeros: the state may span processes)
         like = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), state)
-        restored = ckpt.restore_latest(like=like)
+        restored = ckpt.restore_latest(like=like, older=older_layouts(like))
         if restored is None:
             raise ResumeError(f"{run_dir / CKPT_DIR} holds no checkpoint to resume from.")
         host_state, meta = restored

@@ -1,21 +1,29 @@
-"""Preferences: pairs of recent complete episodes, their labels, and the preference buffer P.
+"""Preferences: pairs of recent complete episodes, their labels, the preference buffer P, and the
+preference stage that owns them inside an iteration.
 
-    pairs = sample_pairs(index, counter, tape_len, key, (rm_steps, rm_pairs))
-    p, valid = label_pairs_in_jit(judge, index, pairs)          # an in-jit judge, vmapped
-    feats_a, feats_b, ret_a, ret_b = pair_inputs(index, pairs)  # what a host judge sees
+    stage = PreferenceStage.of(config, uses_preferences, tape_len, episode_length)
+    pref = stage.init(tape, index)                      # the stage's slot of the TrainState
+    pairs = stage.draw(rollout, key)                    # collect: pairs [rm_steps, rm_pairs]
+    p, valid = label_pairs_in_jit(judge, index, pairs)  # an in-jit judge, vmapped (a host judge
+                                                        # labels the pairs `stage.to_label` marks)
+    pref, key, train_pairs, metrics = stage.add(pref, rollout, key, pairs, p, valid)
+    ep_a, ep_b, p = stage.episodes(pref, rollout, a, b, p)   # one reward-model step's episodes
+    pref, ready, metrics = stage.count_labels(pref, valid)   # RM_WARMUP
 
 The judges themselves (the interface, the label convention `p_a_better = P(first episode
 preferred)`, rule / features / llm, the registry) are in `imap_jax/judges/`.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Tuple
+from typing import Any, Dict, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 
 from imap_jax.judges.base import Judge
-from imap_jax.rollout import EpisodeBatch, EpisodeIndex, EpisodeTape, gather_episodes, usable_episodes
+from imap_jax.rollout import (
+    EpisodeBatch, EpisodeIndex, EpisodeTape, RolloutState, gather_episodes, usable_episodes,
+)
 
 
 class PairSample(NamedTuple):
@@ -130,3 +138,104 @@ def pref_buffer_take(buf: PrefBuffer, slots: jax.Array):
     take = lambda x: x[slots]  # noqa: E731
     return (expand_episodes(jax.tree_util.tree_map(take, buf.a)),
             expand_episodes(jax.tree_util.tree_map(take, buf.b)), buf.p_a_better[slots])
+
+
+# -- the preference stage: which pairs are drawn, what the reward model trains on, when its
+#    rewards are trusted (PREF_BUFFER, PREF_NEW, RM_WARMUP) ------------------------------------------
+
+class PrefState(NamedTuple):
+    """The preference stage's slot of the TrainState; a field is `()` (no leaves) when its option is off."""
+
+    buffer: Any = ()     # PrefBuffer with PREF_BUFFER > 0
+    labelled: Any = ()   # [] float32 labelled pairs the reward model has been trained on, RM_WARMUP > 0
+
+
+class TrainPairs(NamedTuple):
+    """What the reward model's `rm_steps` rounds iterate over, each `[rm_steps, rm_pairs]`: slots
+    of the episode index (tape pairs) or of P (then `a == b`, the label is read from P)."""
+
+    a: jax.Array
+    b: jax.Array
+    p_a_better: jax.Array
+    valid: jax.Array
+
+
+class PreferenceStage:
+    """Pairs for the reward model, P and the warm-up count, from the preference settings alone.
+
+    `buffer` (PREF_BUFFER, 0 = off: each iteration trains on its own fresh pairs of the tape),
+    `new_pairs` (PREF_NEW: `recent` any two usable episodes; `fresh` the first of each pair from
+    this rollout, so no pair is labelled twice), `warmup` (RM_WARMUP labelled pairs before the
+    reward model's advantages are used, 0 = off). A stage of a variant without preferences holds
+    nothing. Pure: every method is jit-able and reads only its arguments."""
+
+    def __init__(self, *, rm_steps: int, rm_pairs: int, rollout_len: int, tape_len: int,
+                 episode_length: int, buffer: int = 0, new_pairs: str = "recent", warmup: int = 0,
+                 uses_preferences: bool = True):
+        self.shape = (rm_steps, rm_pairs)
+        self.rollout_len, self.tape_len, self.episode_length = rollout_len, tape_len, episode_length
+        self.buffer = buffer if uses_preferences else 0
+        self.fresh = bool(self.buffer) and new_pairs == "fresh"
+        self.warmup = warmup if uses_preferences else 0
+
+    @classmethod
+    def of(cls, config, uses_preferences: bool, tape_len: int, episode_length: int) -> "PreferenceStage":
+        """The stage of a Config (its RM_STEPS, RM_PAIRS, ROLLOUT_LEN, PREF_BUFFER, PREF_NEW, RM_WARMUP)."""
+        return cls(rm_steps=config.rm_steps, rm_pairs=config.rm_pairs, rollout_len=config.rollout_len,
+                   tape_len=tape_len, episode_length=episode_length, buffer=config.pref_buffer,
+                   new_pairs=config.pref_new, warmup=config.rm_warmup, uses_preferences=uses_preferences)
+
+    @property
+    def uses_buffer(self) -> bool:
+        return self.buffer > 0
+
+    def init(self, tape: EpisodeTape, index: EpisodeIndex) -> PrefState:
+        """An empty P (when on) and a zero warm-up count (when on)."""
+        buffer = pref_buffer_init(tape, index, self.buffer, self.episode_length) if self.buffer else ()
+        return PrefState(buffer, jnp.zeros((), jnp.float32) if self.warmup else ())
+
+    def draw(self, rollout: RolloutState, key: jax.Array) -> PairSample:
+        """This iteration's new pairs `[rm_steps, rm_pairs]` of the tape (after the rollout)."""
+        fresh_after = rollout.counter - self.rollout_len if self.fresh else None
+        return sample_pairs(rollout.index, rollout.counter, self.tape_len, key, self.shape, fresh_after)
+
+    def to_label(self, pairs: PairSample) -> Optional[jax.Array]:
+        """Which pairs a host judge is asked about: with P only the usable ones (each pair is kept,
+        so each is labelled once); `None` = every pair (the labels of unusable ones are masked)."""
+        return pairs.usable if self.buffer else None
+
+    def add(self, pref: PrefState, rollout: RolloutState, key: jax.Array, pairs: PairSample,
+            p_a_better: jax.Array, valid: jax.Array):
+        """Take this iteration's labels: `-> (pref, key, TrainPairs, metrics)`. Without P the reward
+        model trains on the labelled pairs themselves; with P (Algorithm 1, lines 5-14) they are
+        appended (episodes copied off the tape), the key advances, and the reward model trains on
+        pairs sampled uniformly from P."""
+        if not self.buffer:
+            return pref, key, TrainPairs(pairs.a, pairs.b, p_a_better, valid), {}
+        flat = lambda x: x.reshape(-1)  # noqa: E731
+        ep_a = gather_episodes(rollout.tape, rollout.index, flat(pairs.a), self.episode_length)
+        ep_b = gather_episodes(rollout.tape, rollout.index, flat(pairs.b), self.episode_length)
+        buffer = pref_buffer_add(pref.buffer, ep_a, ep_b, flat(p_a_better), flat(valid))
+        key = jax.random.fold_in(key, 1)
+        slots, ok = pref_buffer_sample(buffer, jax.random.fold_in(key, 2), pairs.a.shape)
+        metrics = {"pref/added": jnp.sum(valid).astype(jnp.float32),
+                   "pref/buffer_pairs": buffer.count.astype(jnp.float32)}
+        return pref._replace(buffer=buffer), key, TrainPairs(slots, slots, p_a_better, ok), metrics
+
+    def episodes(self, pref: PrefState, rollout: RolloutState, a, b, p_a_better):
+        """One reward-model round's pairs as episodes: `a, b [P]` from `TrainPairs` ->
+        `(ep_a, ep_b [P, L, ...], p_a_better [P])`, from P or from the tape."""
+        if self.buffer:
+            return pref_buffer_take(pref.buffer, a)
+        return (gather_episodes(rollout.tape, rollout.index, a, self.episode_length),
+                gather_episodes(rollout.tape, rollout.index, b, self.episode_length), p_a_better)
+
+    def count_labels(self, pref: PrefState, valid: jax.Array):
+        """RM_WARMUP: add this iteration's labelled pairs to the count: `-> (pref, ready, metrics)`,
+        `ready` `[]` bool once the count reaches RM_WARMUP (`None` when the warm-up is off)."""
+        if not self.warmup:
+            return pref, None, {}
+        labelled = pref.labelled + jnp.sum(valid).astype(jnp.float32)
+        ready = labelled >= self.warmup
+        return (pref._replace(labelled=labelled), ready,
+                {"rm/labelled": labelled, "rm/ready": ready.astype(jnp.float32)})

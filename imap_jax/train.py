@@ -29,7 +29,7 @@ from imap_jax import advantages, algorithms, awbc, networks, ppo, preferences
 from imap_jax.config import Config, ConfigError
 from imap_jax.judges import registry
 from imap_jax.rollout import (
-    RolloutState, Transition, gather_episodes, init_rollout_state, make_rollout, warm_up,
+    RolloutState, Transition, init_rollout_state, make_rollout, warm_up,
 )
 
 TAPE_EPISODES = 2  # default tape length in episode lengths
@@ -48,8 +48,28 @@ class TrainState(NamedTuple):
     rollout: RolloutState
     key: jax.Array
     iteration: jax.Array   # [] int32
-    pref: Any = ()         # preferences.PrefBuffer when PREF_BUFFER > 0; () (no leaves) otherwise
-    labelled: Any = ()     # [] float32 labelled pairs the reward model has been trained on, RM_WARMUP > 0; ()
+    pref: preferences.PrefState   # the preference stage's own state (P, the warm-up count)
+
+
+class TrainStateV1(NamedTuple):
+    """The TrainState as checkpoints before the preference stage (2026-12-21) hold it: P and the
+    warm-up count in two slots of their own. The same leaves in the same order, so a run folder
+    of that code resumes (`older_layouts`)."""
+
+    params: Any
+    opt: Any
+    value_norm: Any
+    rm_state: Any
+    rollout: Any
+    key: Any
+    iteration: Any
+    pref: Any = ()
+    labelled: Any = ()
+
+
+def older_layouts(state: TrainState):
+    """`state`'s structure as older checkpoints hold it, newest first (for `Checkpointer.restore`)."""
+    return [TrainStateV1(*state[:-1], state.pref.buffer, state.pref.labelled)]
 
 
 class Advantages(NamedTuple):
@@ -110,7 +130,8 @@ class Trainer:
             raise ConfigError(f"TAPE_LEN={self.tape_len} cannot hold one episode of "
                               f"{env.episode_length} steps; set TAPE_LEN >= {2 * env.episode_length}.")
         self.buffer_episodes = config.buffer_episodes or 2 * config.num_envs
-        self.uses_pref_buffer = bool(config.pref_buffer > 0 and self.source.uses_preferences)
+        self.prefs = preferences.PreferenceStage.of(config, self.source.uses_preferences, self.tape_len,
+                                                    env.episode_length)
         hidden = (config.hidden, config.hidden)
         gru_hidden = config.gru_hidden if config.actor == "gru" else None
         self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init, gru_hidden)
@@ -132,13 +153,8 @@ class Trainer:
         if self.config.stagger:
             rollout = warm_up(self.env, self.policy, params.actor, rollout, jax.random.fold_in(key_env, 1),
                               self.env.episode_length)
-        pref = ()
-        if self.uses_pref_buffer:
-            pref = preferences.pref_buffer_init(rollout.tape, rollout.index, self.config.pref_buffer,
-                                                self.env.episode_length)
-        labelled = jnp.zeros((), jnp.float32) if self.config.rm_warmup else ()
-        return TrainState(params, self.ppo_init(params), ppo.value_norm_init(),
-                          self.source.init(key_rm), rollout, key, jnp.zeros((), jnp.int32), pref, labelled)
+        return TrainState(params, self.ppo_init(params), ppo.value_norm_init(), self.source.init(key_rm),
+                          rollout, key, jnp.zeros((), jnp.int32), self.prefs.init(rollout.tape, rollout.index))
 
     # -- collect: rollout + pair sampling --------------------------------------------------------
     def collect(self, state: TrainState):
@@ -151,13 +167,7 @@ class Trainer:
         copy serves every variant that shares the env (their TrainStates differ elsewhere)."""
         key, key_roll, key_pairs = jax.random.split(key, 3)
         rollout, traj = self.rollout(actor_params, rollout, key_roll)
-        # PREF_NEW=fresh: each new pair for P has an episode of this rollout, so no pair is drawn
-        # (labelled) twice; recent: any two usable episodes, the same draws as without P
-        fresh = self.uses_pref_buffer and self.config.pref_new == "fresh"
-        fresh_after = rollout.counter - self.config.rollout_len if fresh else None
-        pairs = preferences.sample_pairs(rollout.index, rollout.counter, self.tape_len, key_pairs,
-                                         (self.config.rm_steps, self.config.rm_pairs), fresh_after)
-        return rollout, key, traj, pairs
+        return rollout, key, traj, self.prefs.draw(rollout, key_pairs)
 
     def label(self, state: TrainState, pairs):
         """In-jit labels `(p_a_better, valid)`, both `[rm_steps, rm_pairs]`."""
@@ -166,43 +176,24 @@ class Trainer:
         return preferences.label_pairs_in_jit(self.judge, state.rollout.index, pairs)
 
     # -- learn: reward model -> advantages -> PPO --------------------------------------------------
-    def _add_to_pref_buffer(self, state: TrainState, pairs, p_a_better, valid):
-        """P with this iteration's labelled pairs appended (their episodes copied off the tape)."""
-        rs, max_len = state.rollout, self.env.episode_length
-        flat = lambda x: x.reshape(-1)  # noqa: E731
-        ep_a = gather_episodes(rs.tape, rs.index, flat(pairs.a), max_len)
-        ep_b = gather_episodes(rs.tape, rs.index, flat(pairs.b), max_len)
-        return preferences.pref_buffer_add(state.pref, ep_a, ep_b, flat(p_a_better), flat(valid))
-
-    def _update_reward_model(self, state: TrainState, pairs, p_a_better, valid, traj: Transition,
-                             pref_key=None):
-        """rm_steps rounds of the source's update on pairs of the tape (pairs [rm_steps, rm_pairs]),
-        or, with P (`state.pref`), on minibatches sampled from P with `pref_key`."""
-        rs = state.rollout
-        max_len = self.env.episode_length
-        from_buffer = self.uses_pref_buffer
+    def _update_reward_model(self, state: TrainState, train_pairs: preferences.TrainPairs, traj: Transition):
+        """rm_steps rounds of the source's update, one per row of `train_pairs` (`[rm_steps,
+        rm_pairs]`, from the preference stage: pairs of the tape or of P)."""
+        if not self.source.uses_preferences:
+            return state.rm_state, {}
 
         def step(rm_state, xs):
             a, b, p, ok, transitions = xs
-            if from_buffer:          # a, b: the same slots of P; p is read from P
-                ep_a, ep_b, p = preferences.pref_buffer_take(state.pref, a)
-            else:
-                ep_a = gather_episodes(rs.tape, rs.index, a, max_len)
-                ep_b = gather_episodes(rs.tape, rs.index, b, max_len)
+            ep_a, ep_b, p = self.prefs.episodes(state.pref, state.rollout, a, b, p)
             return self.source.update_step(rm_state, ep_a, ep_b, p, ok, transitions)
 
-        if not self.source.uses_preferences:
-            return state.rm_state, {}
-        if from_buffer:
-            slots, ok = preferences.pref_buffer_sample(state.pref, pref_key, pairs.a.shape)
-            pairs, valid = pairs._replace(a=slots, b=slots), ok
         transitions = None
         if self.source.uses_transitions:   # the rollout [T, E] in rm_steps equal minibatches (remainder dropped)
             steps = self.config.rm_steps
             size = self.config.batch_size // steps
             split = lambda x: x.reshape((-1,) + x.shape[2:])[:steps * size].reshape((steps, size) + x.shape[2:])  # noqa: E731
             transitions = (split(traj.obs), split(traj.action), split(traj.global_state))
-        xs = (pairs.a, pairs.b, p_a_better, valid, transitions)
+        xs = tuple(train_pairs) + (transitions,)
         rm_state, metrics = jax.lax.scan(step, state.rm_state, xs)
         return rm_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
@@ -232,23 +223,21 @@ class Trainer:
                       "rm/decomp_gap": jnp.mean(jnp.abs(reward_gap))}
         return Advantages(raw_value, value, next_value, adv_tot, adv_local, returns, checks)
 
-    def warmup_advantages(self, adv: Advantages, traj: Transition, labelled: jax.Array):
-        """RM_WARMUP: `adv` while fewer than RM_WARMUP labelled pairs (`labelled`, []) have trained
-        the reward model, the advantages of the env's own (sparse) reward `traj.reward` instead,
-        A_tot for every actor's stream too; `-> (Advantages, ready [] float32)`. An untrained model's
+    def warmup_advantages(self, adv: Advantages, traj: Transition, ready: jax.Array) -> Advantages:
+        """RM_WARMUP: `adv` once `ready` ([] bool: RM_WARMUP labelled pairs have trained the reward
+        model, `PreferenceStage.count_labels`), before that the advantages of the env's own (sparse)
+        reward `traj.reward` instead, A_tot for every actor's stream too. An untrained model's
         rewards are an arbitrary function of (o, a) (no labels move Q; only the V-step moves V) that
         normalised advantages amplify into a confident policy; with the rule judge and no wins every
         pair is a tie, so that can last (docs/trainer.md, "Before the first preference")."""
         cfg = self.config
-        ready = labelled >= cfg.rm_warmup
         sparse_tot, _, sparse_returns = advantages.dual_advantages(   # the same critic values as `adv`
             algorithms.EnvRewardSource().rewards((), traj), adv.value, adv.next_value, traj.terminated,
             traj.truncated, cfg.gamma, cfg.gae_lambda, cfg.local_delta)
         pick = lambda model, env: jnp.where(ready, model, env)  # noqa: E731
         local = None if adv.adv_local is None else pick(adv.adv_local, sparse_tot[..., None])
-        adv = adv._replace(adv_tot=pick(adv.adv_tot, sparse_tot), adv_local=local,
-                           returns=pick(adv.returns, sparse_returns))
-        return adv, ready.astype(jnp.float32)
+        return adv._replace(adv_tot=pick(adv.adv_tot, sparse_tot), adv_local=local,
+                            returns=pick(adv.returns, sparse_returns))
 
     def agent_advantages(self, adv: Advantages) -> jax.Array:
         """`[T, E, N]`: the stream each actor's PPO loss reads (before ADV_NORM): A^loc_i with a
@@ -266,22 +255,17 @@ class Trainer:
     def _learn(self, state: TrainState, traj: Transition, pairs, p_a_better, valid):
         cfg = self.config
         valid = jnp.logical_and(valid, pairs.usable)
-        pref_key, pref_metrics = None, {}
-        if self.uses_pref_buffer:   # Algorithm 1: add the labelled pairs to P, then sample from P
-            state = state._replace(pref=self._add_to_pref_buffer(state, pairs, p_a_better, valid),
-                                   key=jax.random.fold_in(state.key, 1))
-            pref_key = jax.random.fold_in(state.key, 2)
-            pref_metrics = {"pref/added": jnp.sum(valid).astype(jnp.float32),
-                            "pref/buffer_pairs": state.pref.count.astype(jnp.float32)}
-        rm_state, rm_metrics = self._update_reward_model(state, pairs, p_a_better, valid, traj, pref_key)
+        pref, key, train_pairs, pref_metrics = self.prefs.add(state.pref, state.rollout, state.key, pairs,
+                                                              p_a_better, valid)
+        state = state._replace(pref=pref, key=key)
+        rm_state, rm_metrics = self._update_reward_model(state, train_pairs, traj)
         rewards = self.source.rewards(rm_state, traj)
 
         adv = self.advantages(state.params.critic, state.value_norm, traj, rewards)
-        labelled, warmup_metrics = state.labelled, {}
-        if cfg.rm_warmup:            # the pairs this iteration's reward-model steps were trained on count
-            labelled = labelled + jnp.sum(valid).astype(jnp.float32)
-            adv, ready = self.warmup_advantages(adv, traj, labelled)
-            warmup_metrics = {"rm/labelled": labelled, "rm/ready": ready}
+        # the pairs this iteration's reward-model steps were trained on count towards RM_WARMUP
+        pref, ready, warmup_metrics = self.prefs.count_labels(pref, valid)
+        if ready is not None:
+            adv = self.warmup_advantages(adv, traj, ready)
         raw_value, returns = adv.raw_value, adv.returns
         raw_agents = self.agent_advantages(adv)
         adv_agents = ppo.apply_advantage_norm(raw_agents, cfg.adv_norm)
@@ -314,7 +298,7 @@ class Trainer:
             metrics["rm/w_min"] = jnp.min(rewards.weights)
             metrics.update(adv.checks)
         new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
-                               state.rollout, key, state.iteration + 1, state.pref, labelled)
+                               state.rollout, key, state.iteration + 1, pref)
         return new_state, metrics
 
     def _q_minus_v(self, rewards) -> jax.Array:

@@ -63,11 +63,11 @@ def runs(tmp_path_factory):
     resumed_summary = host.run(host.config_of(killed), killed, progress=False, resume=True, runner=runner)
     like = jax.eval_shape(jax.vmap(Trainer(cfg).init), jax.random.split(jax.random.PRNGKey(0), 2))
     like = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), like)
-    return cfg, straight, killed, before_resume, resumed_summary, like
+    return cfg, straight, killed, before_resume, resumed_summary, like, runner
 
 
 def test_resume_after_kill_equals_straight_run_bitwise(runs):
-    cfg, straight, killed, before, summary, like = runs
+    cfg, straight, killed, before, summary, like, _ = runs
     assert [r["iteration"] for r in before] == [1, 2]
     a, meta_a = _latest(straight, like)
     b, meta_b = _latest(killed, like)
@@ -75,7 +75,7 @@ def test_resume_after_kill_equals_straight_run_bitwise(runs):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)          # params, optimiser, reward model, envs, keys
     np.testing.assert_array_equal(b.iteration, [ITERS, ITERS])
-    assert (b.pref.count > 0).all()                  # P is in the checkpoint, with pairs in it
+    assert (b.pref.buffer.count > 0).all()           # P is in the checkpoint, with pairs in it
     assert _rows(straight) == _rows(killed)          # appended, no duplicated or missing lines
     assert [r["iteration"] for r in _rows(killed)] == list(range(1, ITERS + 1))
     assert summary["iterations"] == ITERS
@@ -84,22 +84,53 @@ def test_resume_after_kill_equals_straight_run_bitwise(runs):
     ckpt.close()
 
 
+def test_a_run_folder_of_the_older_state_layout_resumes_bitwise(runs, tmp_path):
+    """A checkpoint written before the preference stage held P and the warm-up count in
+    TrainState slots of their own (`train.TrainStateV1`): today's layout alone refuses it, the
+    resume reads it through `train.older_layouts` and ends equal to the straight run."""
+    from imap_jax.checkpoint import ResumeError
+    from imap_jax.train import TrainStateV1, older_layouts
+
+    cfg, straight, killed, _, _, like, runner = runs
+    old = tmp_path / "old"
+    (old / "checkpoints").mkdir(parents=True)
+    (old / "config.json").write_text((killed / "config.json").read_text())
+    lines = (killed / "metrics.jsonl").read_text().splitlines(keepends=True)
+    (old / "metrics.jsonl").write_text("".join(lines[:KILL_AT]))
+    source = Checkpointer(killed / "checkpoints")
+    state, meta = source.restore(KILL_AT, like)
+    source.close()
+    legacy = older_layouts(state)[0]
+    assert isinstance(legacy, TrainStateV1) and legacy.labelled == ()
+    ckpt = Checkpointer(old / "checkpoints")
+    ckpt.save(KILL_AT, legacy, meta)
+    with pytest.raises(ResumeError, match="another structure"):
+        ckpt.restore(KILL_AT, like)
+    ckpt.close()
+    host.run(host.config_of(old), old, progress=False, resume=True, runner=runner)
+    a, _ = _latest(straight, like)
+    b, _ = _latest(old, like)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert _rows(old) == _rows(straight)
+
+
 def test_same_seed_and_config_give_the_same_numbers(runs):
     """Two independent runs of one config: identical metric lines (the killed run's first two)."""
-    _, straight, _, before, _, _ = runs
+    _, straight, _, before, _, _, _ = runs
     assert _rows(straight)[:KILL_AT] == before
     assert all(r["finite"] == 1.0 for r in before)
     assert before[0]["ppo/actor_loss"] is not None and before[-1]["rm/pref_loss"] is not None
 
 
 def test_tensorboard_events_are_written(runs):
-    _, straight, _, _, _, _ = runs
+    _, straight, _, _, _, _, _ = runs
     events = list((straight / "tb").glob("events.out.tfevents.*"))
     assert events and b"ppo/actor_loss" in events[0].read_bytes()
 
 
 def test_eval_loads_the_checkpoint_and_plays_the_deterministic_policy(runs, capsys):
-    cfg, straight, _, _, _, _ = runs
+    cfg, straight, _, _, _, _, _ = runs
     _, trainer, state, step = evaluate.load_checkpoint(straight)
     assert step == ITERS
     scores = evaluate.evaluate_params(trainer, state.params.actor, episodes=3)
@@ -115,7 +146,7 @@ def test_eval_loads_the_checkpoint_and_plays_the_deterministic_policy(runs, caps
 
 
 def test_cli_resume_of_a_finished_run_keeps_its_lines(runs, capsys):
-    _, straight, _, _, _, _ = runs
+    _, straight, _, _, _, _, _ = runs
     lines = _rows(straight)
     assert cli.main(["train", f"RESUME={straight}"]) == 0
     assert _rows(straight) == lines
@@ -161,7 +192,7 @@ def test_load_policy_reads_the_exported_actor_and_acts_like_the_trained_state(ru
     import imap_jax
     from imap_jax.checkpoint import ACTOR_FILE
 
-    _, straight, _, _, _, _ = runs
+    _, straight, _, _, _, _, _ = runs
     actor_file = straight / ACTOR_FILE
     ckpt_bytes = sum(p.stat().st_size for p in (straight / "checkpoints").rglob("*") if p.is_file())
     assert actor_file.exists() and actor_file.stat().st_size < ckpt_bytes / 4

@@ -96,7 +96,7 @@ def test_pref_buffer_holds_labelled_episodes_and_feeds_the_q_step(trained):
     assert idle.any()                                              # iterations without new episodes ...
     assert (metrics["rm/valid_pairs"][0][idle] > 0).all()          # ... still train the reward model from P
     assert (metrics["rm/valid_pairs"][0][total == 0] == 0).all()
-    pref = jax.tree_util.tree_map(lambda x: x[0], state.pref)
+    pref = jax.tree_util.tree_map(lambda x: x[0], state.pref.buffer)
     ep_a, ep_b, p = jax.device_get(preferences.pref_buffer_take(pref, jnp.arange(12)))
     # the stored label is the rule judge's on the stored episodes' sparse returns
     ra, rb = ep_a.sparse_return, ep_b.sparse_return

@@ -51,7 +51,7 @@ def test_warm_up_ends_with_the_first_labels_and_then_imap_leaves_sparse_mappo(sp
     _, state, metrics = _run("ALGO=imap", "RM_WARMUP=1")
     np.testing.assert_allclose(metrics["rm/labelled"], np.cumsum(2 * metrics["rm/valid_pairs"]), atol=1e-4)
     np.testing.assert_array_equal(metrics["rm/ready"], (metrics["rm/labelled"] >= 1).astype(np.float32))
-    assert metrics["rm/ready"][-1] == 1.0 and float(state.labelled) == metrics["rm/labelled"][-1]
+    assert metrics["rm/ready"][-1] == 1.0 and float(state.pref.labelled) == metrics["rm/labelled"][-1]
     assert not _leaves_close(state.params.actor, sparse_state.params.actor)
 
 
