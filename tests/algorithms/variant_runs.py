@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from fast_compile import compile_fast
 from imap_jax import algorithms
 from imap_jax.config import parse_overrides
 from imap_jax.train import Trainer
@@ -74,14 +75,6 @@ def check_coverage(tasks):
 MAY_BE_NAN = ("train/episode_return", "train/episode_length")
 
 
-# These programs run a few tiny steps, so compile time is all that counts: LLVM's optimisation
-# level 0 compiles the MJX rollouts ~25% faster (same XLA graph, same semantics).
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def _compile(fn, *args):
-    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE (a compiled callable of the same args)."""
-    return jax.jit(fn).lower(*args).compile(FAST_COMPILE)
 
 
 def _changed(a, b) -> bool:
@@ -96,16 +89,16 @@ def run_every_variant(env_name: str, extra=()):
     out = {}
     for name, t in trainers.items():
         key0 = jax.random.PRNGKey(0)
-        state0 = state = _compile(t.init, key0)(key0)   # jitted: eager MJX/combat resets cost more
+        state0 = state = compile_fast(t.init, key0)(key0)   # jitted: eager MJX/combat resets cost more
         if t.variant.env_reward not in collect:
-            collect[t.variant.env_reward] = _compile(t.collect_from, state.params.actor, state.rollout, state.key)
+            collect[t.variant.env_reward] = compile_fast(t.collect_from, state.params.actor, state.rollout, state.key)
         label, learn = jax.jit(t.label), None
         history = []
         for _ in range(ITERS):
             rollout, key, traj, pairs = collect[t.variant.env_reward](state.params.actor, state.rollout, state.key)
             state = state._replace(rollout=rollout, key=key)
             p, valid = label(state, pairs)
-            learn = learn or _compile(t.learn, state, traj, pairs, p, valid)
+            learn = learn or compile_fast(t.learn, state, traj, pairs, p, valid)
             state, metrics = learn(state, traj, pairs, p, valid)
             history.append(jax.device_get(metrics))
         metrics = {k: np.stack([h[k] for h in history]) for k in history[0]}

@@ -13,12 +13,11 @@ import pytest
 import envs
 from envs import mamujoco
 from envs.core import UnknownNameError
+from fast_compile import compile_fast
 
 BATCH = 4
 STEPS = 14
 SHORT_EPISODE = 6
-# these programs run a few small batches: XLA's lowest optimisation level halves compile time
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def rollout_fn(env):
@@ -35,7 +34,7 @@ def rollout_fn(env):
 
     def call(state, actions):
         if "run" not in compiled:
-            compiled["run"] = jax.jit(run).lower(state, actions).compile(FAST_COMPILE)
+            compiled["run"] = compile_fast(run, state, actions)
         return compiled["run"](state, actions)
 
     return call

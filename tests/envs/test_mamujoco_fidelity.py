@@ -26,6 +26,7 @@ from gymnasium_robotics.envs.multiagent_mujoco.obsk import build_obs
 
 from envs import mamujoco
 from envs.mamujoco.env import ASSETS
+from fast_compile import compile_fast
 
 SCENARIO = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "swimmer": "Swimmer",
             "reacher": "Reacher", "walker2d": "Walker2d", "ant": "Ant"}
@@ -39,19 +40,12 @@ REWARD_MAX = 1e-4
 # relative), Reacher's sin/cos/fingertip are computed in float32; rewards are float32 sums.
 NATIVE_OBS_RTOL, NATIVE_OBS_ATOL = 1e-6, 1e-6
 NATIVE_REWARD_MAX = 1e-5
-# these programs run once on small batches: XLA's lowest optimisation level halves compile time
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 # HalfCheetah 6x1 shares 2x3's physics; its observations are checked on 2x3's stepped states.
 # Ant's other partitions likewise on 2x4's (from the global state, which holds every feature an
 # Ant agent observes), against mamujoco_v1's own obsk.build_obs of the reference's data
 SHARED = {"ant_2x4": ("ant_2x4d", "ant_4x2")}
 ONE_STEP_TASKS = tuple(n for n in mamujoco.NAMES
                        if n != "halfcheetah_6x1" and n not in sum(SHARED.values(), ()))
-
-
-def compile_once(fn, *args):
-    """`fn` compiled for `args`' shapes at a low optimisation level (tests only)."""
-    return jax.jit(fn).lower(*args).compile(FAST_COMPILE)
 
 
 def reference(name, agent_obsk=1):
@@ -139,7 +133,7 @@ def one_step(request):
 
     args = [jnp.asarray(np.array(rec[k]), jnp.float32)
             for k in ("qpos", "qvel", "warm", "act", "before")]
-    out = jax.device_get(compile_once(jax.vmap(step_from), *args)(*args))
+    out = jax.device_get(compile_fast(jax.vmap(step_from), *args)(*args))
     return request.param, env, rec, out
 
 
@@ -195,7 +189,7 @@ def native_run(request):
         return jax.lax.scan(body, first, (rows, qpos, qvel, acts, restart))[1]
 
     args = (jnp.asarray(ref_rows), f32("qpos"), f32("qvel"), f32("act"), jnp.asarray(restart))
-    out = jax.device_get(compile_once(run, *args)(*args))
+    out = jax.device_get(compile_fast(run, *args)(*args))
     return name, env, rec, ref_rows, restart, out
 
 
@@ -285,7 +279,7 @@ def test_reset_observations_match_for_every_k(name):
     data = ma.single_agent_env.unwrapped.data
     qpos, qvel = data.qpos.copy(), data.qvel.copy()
     ma.close()
-    d = compile_once(base.data_of, qpos.astype(np.float32), qvel.astype(np.float32))(qpos, qvel)
+    d = compile_fast(base.data_of, qpos.astype(np.float32), qvel.astype(np.float32))(qpos, qvel)
     for agent_obsk in (0, 1, 2, 3):
         ma = reference(name, agent_obsk)
         obs, _ = ma.reset(seed=7)

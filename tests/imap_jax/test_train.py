@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fast_compile import compile_fast
 from imap_jax import algorithms, cli, host, networks, parallel, preferences
 from imap_jax.config import parse_overrides
 from imap_jax.train import FINITE_KEY, Trainer, make_train
@@ -196,9 +197,7 @@ def test_halfcheetah_vmapped_seeds(tmp_path):
                            "MINIBATCH_SIZE=16", "EPOCHS=1", "HIDDEN=16", "RM_HIDDEN=16", "RM_STEPS=1",
                            "RM_PAIRS=2", "ENV_EPISODE_LENGTH=16", "TOTAL_STEPS=64"])
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.seeds)
-    # a tiny run: compile time is all that counts, so LLVM optimisation level 0 (same XLA graph)
-    fast = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-    state, metrics = jax.jit(jax.vmap(make_train(cfg))).lower(keys).compile(fast)(keys)
+    state, metrics = compile_fast(jax.vmap(make_train(cfg)), keys)(keys)   # a tiny run: compile time counts
     metrics = jax.device_get(metrics)
     assert metrics["train/episodes"].shape == (2, 2)
     assert (metrics["train/episodes"] == 2).all()                 # 2 envs x one 16-step episode per iteration
