@@ -167,11 +167,20 @@ def hopper_healthy(qpos, qvel):
     return ok_state & ok_z & ok_angle
 
 
-def _hopper_reward(qpos_before, d, ctrl, dt):
-    healthy = hopper_healthy(d.qpos, d.qvel)
-    reward = (_x_velocity(qpos_before, d, dt) + HOPPER_HEALTHY_REWARD * healthy
-              - HOPPER_CTRL_COST * jnp.sum(ctrl**2))
-    return reward, ~healthy
+def forward_healthy_reward(healthy, bonus: float, ctrl_cost: float):
+    """The -v5 reward of the walking robots (Hopper, Walker2d): forward x velocity + `bonus` *
+    1[healthy] - `ctrl_cost` |a|^2, ending the episode when unhealthy. `healthy(d) -> [] bool`;
+    `-> reward(qpos_before, d, ctrl, dt) -> (reward [], unhealthy [] bool)`."""
+
+    def reward(qpos_before, d, ctrl, dt):
+        ok = healthy(d)
+        return (_x_velocity(qpos_before, d, dt) + bonus * ok - ctrl_cost * jnp.sum(ctrl**2)), ~ok
+
+    return reward
+
+
+_hopper_reward = forward_healthy_reward(lambda d: hopper_healthy(d.qpos, d.qvel),
+                                        HOPPER_HEALTHY_REWARD, HOPPER_CTRL_COST)
 
 
 HOPPER = Task(
@@ -328,11 +337,8 @@ def walker_healthy(qpos):
             & (WALKER_HEALTHY_ANGLE[0] < angle) & (angle < WALKER_HEALTHY_ANGLE[1]))
 
 
-def _walker_reward(qpos_before, d, ctrl, dt):
-    healthy = walker_healthy(d.qpos)
-    reward = (_x_velocity(qpos_before, d, dt) + WALKER_HEALTHY_REWARD * healthy
-              - WALKER_CTRL_COST * jnp.sum(ctrl**2))
-    return reward, ~healthy
+_walker_reward = forward_healthy_reward(lambda d: walker_healthy(d.qpos), WALKER_HEALTHY_REWARD,
+                                        WALKER_CTRL_COST)
 
 
 WALKER2D = Task(
