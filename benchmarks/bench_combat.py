@@ -27,6 +27,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import envs  # noqa: E402
+from envs.core import batch_rollout  # noqa: E402
 from timing import random_valid_actions, time_compiled  # noqa: E402
 
 PAIRS = (("protoss_5_vs_5", "smacv2_5_units"), ("protoss_10_vs_10", "smacv2_10_units"))
@@ -35,21 +36,11 @@ SMAX_PYTHON = os.path.join(ROOT, ".venv-bench", "bin", "python")
 
 
 def make_run(env, num_envs: int, steps: int):
-    """jit-compiled `run(key) -> checksum` stepping `num_envs` envs for `steps` steps."""
-
-    def run(key):
-        key_reset, key_steps = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
-
-        def body(state, key_step):
-            actions = random_valid_actions(key_step, state.avail_actions)
-            state = jax.vmap(env.step)(state, actions)
-            return state, state.reward.sum()
-
-        state, rewards = jax.lax.scan(body, state, jax.random.split(key_steps, steps))
-        return rewards.sum()
-
-    return jax.jit(run)
+    """jit-compiled `run(key) -> checksum` stepping `num_envs` envs for `steps` steps (random
+    valid actions by the sampler the SMAX side uses too)."""
+    rollout = batch_rollout(env, num_envs, steps, act=lambda s, k: random_valid_actions(k, s.avail_actions),
+                            record=lambda s: s.reward.sum())
+    return jax.jit(lambda key: rollout(key)[1].sum())
 
 
 def bench_ours(name: str, num_envs: int, steps: int, repeats: int):

@@ -28,6 +28,7 @@ machine, and what each costs in fidelity.
 """
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import sys
@@ -41,6 +42,7 @@ import numpy as np
 from mujoco import mjx, rollout
 
 from envs import mamujoco
+from envs.core import batch_rollout, uniform_actions
 from envs.mamujoco.env import ACCELERATOR_PHYSICS, PHYSICS_PRESETS, load_model
 from envs.mamujoco.native import available_threads
 from envs.mamujoco.tasks import hopper_healthy
@@ -122,19 +124,8 @@ def raw_mjx_fn(model, frame_skip, batch, steps, unroll=False):
 
 
 def env_fn(env, batch, steps):
-    def run(key):
-        k0, k1 = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k0, batch))
-
-        def body(state, k):
-            a = jax.random.uniform(k, (batch, env.num_agents, env.action_size), jnp.float32,
-                                   -1, 1)
-            return jax.vmap(env.step)(state, a), None
-
-        state, _ = jax.lax.scan(body, state, jax.random.split(k1, steps))
-        return state.obs
-
-    return jax.jit(run)
+    run = batch_rollout(env, batch, steps, act=functools.partial(uniform_actions, env))
+    return jax.jit(lambda key: run(key)[0].obs)
 
 
 def speed(args):

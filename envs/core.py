@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Protocol, Sequence, Tuple
+from typing import Any, Callable, Dict, Optional, Protocol, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -107,6 +107,37 @@ class Env(Protocol):
     def reset(self, key: jax.Array) -> EnvState: ...
 
     def step(self, state: EnvState, actions: jax.Array) -> EnvState: ...
+
+
+def batch_rollout(env, num_envs: int, num_steps: int, act: Callable, record: Callable = lambda states: ()):
+    """`run(key) -> (states [E] after the last step, records [T, ...])`, pure and jit-able:
+    `num_envs` envs reset from the first of `split(key)`, then `num_steps` steps of
+    `vmap(env.step)` with `act(states, key) -> actions [E, N(, A)]`, one key per step from the
+    second; `record(states)` after each step is stacked. What the benchmarks and the judges'
+    agreement experiment step (random actions, scripted ones) instead of the trainer's rollout."""
+
+    def run(key):
+        key_reset, key_steps = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
+
+        def body(states, key_step):
+            states = jax.vmap(env.step)(states, act(states, key_step))
+            return states, record(states)
+
+        return jax.lax.scan(body, states, jax.random.split(key_steps, num_steps))
+
+    return run
+
+
+def uniform_actions(env, states, key: jax.Array) -> jax.Array:
+    """Random actions of a batch of states `[E]`: continuous `[E, N, A]` uniform in
+    [-ACTION_BOUND, ACTION_BOUND]; discrete `[E, N]` uniform over each agent's available actions."""
+    batch = states.avail_actions.shape[0]
+    if not env.discrete:
+        return jax.random.uniform(key, (batch, env.num_agents, env.action_size), jnp.float32,
+                                  -ACTION_BOUND, ACTION_BOUND)
+    logits = jnp.where(states.avail_actions, 0.0, -jnp.inf)
+    return jax.random.categorical(key, logits).astype(jnp.int32)
 
 
 def agent_ids(num_agents: int) -> jax.Array:

@@ -103,6 +103,8 @@ def env_episodes(env, num_envs: int, num_steps: int, seed: int) -> Tuple[np.ndar
     import jax
     import jax.numpy as jnp
 
+    from envs.core import batch_rollout
+
     noise = jnp.linspace(0.0, 1.0, num_envs)
 
     def act(state, key, eps):
@@ -113,21 +115,21 @@ def env_episodes(env, num_envs: int, num_steps: int, seed: int) -> Tuple[np.ndar
         use_random = jax.random.uniform(key_mix, random.shape) < eps
         return jnp.where(use_random, random, scripted).astype(jnp.int32)
 
+    steps = batch_rollout(env, num_envs, num_steps,
+                          act=lambda states, key: jax.vmap(act)(states, jax.random.split(key, num_envs), noise),
+                          record=lambda states: (states.features, states.done, states.reward))
+
+    def returns(done, reward):
+        """`[T, E]`: the env reward summed over each episode so far, this step included."""
+        def add(ret, step):
+            ret = ret + step[1]
+            return jnp.where(step[0], 0.0, ret), ret
+
+        return jax.lax.scan(add, jnp.zeros((num_envs,)), (done, reward))[1]
+
     def rollout(key):
-        key_reset, key_steps = jax.random.split(key)
-        states = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
-
-        def body(carry, key):
-            states, ret = carry
-            keys = jax.random.split(key, num_envs)
-            actions = jax.vmap(act)(states, keys, noise)
-            states = jax.vmap(env.step)(states, actions)
-            ret = ret + states.reward
-            return (states, jnp.where(states.done, 0.0, ret)), (states.features, states.done, ret)
-
-        carry = (states, jnp.zeros((num_envs,)))
-        _, (feats, done, ret) = jax.lax.scan(body, carry, jax.random.split(key_steps, num_steps))
-        return feats, done, ret
+        feats, done, reward = steps(key)[1]
+        return feats, done, returns(done, reward)
 
     feats, done, ret = jax.device_get(jax.jit(rollout)(jax.random.PRNGKey(seed)))
     done = np.asarray(done)
