@@ -44,7 +44,7 @@ def series(rows: Sequence[Dict], key: str, every: int):
 
 # method options shown in a run's label where its config.json differs from Config's default
 LABEL_KEYS = ("judge", "rm_warmup", "pref_gamma", "ties", "awbc_beta", "awbc_norm", "stagger", "adv_norm",
-              "local_delta", "pref_buffer", "ent_coef")
+              "local_delta", "pref_buffer", "pref_labels", "ent_coef")
 
 
 def label_of(run_dir: Path) -> str:

@@ -103,6 +103,7 @@ class Config:
     pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
     #                             (0 by default: P trained worse in a short check, docs/trainer.md)
     pref_new: str = "recent"    # P's new pairs: recent (any two usable episodes, as without P) | fresh (one of this rollout)
+    pref_labels: int = 0        # new pairs labelled per iteration, at most (the first usable ones); 0 = all RM_STEPS*RM_PAIRS
     pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
     stagger: bool = False       # random warm-up steps per env at init: episode phases decorrelated
     judge: str = "rule"
@@ -224,6 +225,9 @@ class Config:
              f"PREF_GAMMA={self.pref_gamma} must be in (0, 1] (1 = undiscounted BT logit).")
         new_pairs = self.rm_steps * self.rm_pairs
         need(self.pref_buffer >= 0, f"PREF_BUFFER={self.pref_buffer} must be >= 0 (0 = off).")
+        need(0 <= self.pref_labels <= new_pairs,
+             f"PREF_LABELS={self.pref_labels} must be between 0 (every drawn pair) and the "
+             f"RM_STEPS*RM_PAIRS={new_pairs} pairs drawn per iteration.")
         need(self.pref_buffer == 0 or self.pref_buffer >= new_pairs,
              f"PREF_BUFFER={self.pref_buffer} is smaller than the RM_STEPS*RM_PAIRS={new_pairs} pairs "
              f"labelled per iteration; set PREF_BUFFER=0 (off) or at least {new_pairs}.")

@@ -165,25 +165,30 @@ class PreferenceStage:
 
     `buffer` (PREF_BUFFER, 0 = off: each iteration trains on its own fresh pairs of the tape),
     `new_pairs` (PREF_NEW: `recent` any two usable episodes; `fresh` the first of each pair from
-    this rollout, so no pair is labelled twice), `warmup` (RM_WARMUP labelled pairs before the
-    reward model's advantages are used, 0 = off). A stage of a variant without preferences holds
+    this rollout, so no pair is labelled twice), `labels` (PREF_LABELS: at most this many of the
+    drawn pairs are labelled per iteration, the first usable ones; 0 = every drawn pair: the
+    labelling budget of a slow judge), `warmup` (RM_WARMUP labelled pairs before the reward
+    model's advantages are used, 0 = off). A stage of a variant without preferences holds
     nothing. Pure: every method is jit-able and reads only its arguments."""
 
     def __init__(self, *, rm_steps: int, rm_pairs: int, rollout_len: int, tape_len: int,
-                 episode_length: int, buffer: int = 0, new_pairs: str = "recent", warmup: int = 0,
-                 uses_preferences: bool = True):
+                 episode_length: int, buffer: int = 0, new_pairs: str = "recent", labels: int = 0,
+                 warmup: int = 0, uses_preferences: bool = True):
         self.shape = (rm_steps, rm_pairs)
         self.rollout_len, self.tape_len, self.episode_length = rollout_len, tape_len, episode_length
         self.buffer = buffer if uses_preferences else 0
         self.fresh = bool(self.buffer) and new_pairs == "fresh"
+        self.labels = labels if uses_preferences else 0
         self.warmup = warmup if uses_preferences else 0
 
     @classmethod
     def of(cls, config, uses_preferences: bool, tape_len: int, episode_length: int) -> "PreferenceStage":
-        """The stage of a Config (its RM_STEPS, RM_PAIRS, ROLLOUT_LEN, PREF_BUFFER, PREF_NEW, RM_WARMUP)."""
+        """The stage of a Config (its RM_STEPS, RM_PAIRS, ROLLOUT_LEN, PREF_BUFFER, PREF_NEW,
+        PREF_LABELS, RM_WARMUP)."""
         return cls(rm_steps=config.rm_steps, rm_pairs=config.rm_pairs, rollout_len=config.rollout_len,
                    tape_len=tape_len, episode_length=episode_length, buffer=config.pref_buffer,
-                   new_pairs=config.pref_new, warmup=config.rm_warmup, uses_preferences=uses_preferences)
+                   new_pairs=config.pref_new, labels=config.pref_labels, warmup=config.rm_warmup,
+                   uses_preferences=uses_preferences)
 
     @property
     def uses_buffer(self) -> bool:
@@ -195,14 +200,21 @@ class PreferenceStage:
         return PrefState(buffer, jnp.zeros((), jnp.float32) if self.warmup else ())
 
     def draw(self, rollout: RolloutState, key: jax.Array) -> PairSample:
-        """This iteration's new pairs `[rm_steps, rm_pairs]` of the tape (after the rollout)."""
+        """This iteration's new pairs `[rm_steps, rm_pairs]` of the tape (after the rollout); with
+        PREF_LABELS only the first `labels` usable ones (row-major) stay usable."""
         fresh_after = rollout.counter - self.rollout_len if self.fresh else None
-        return sample_pairs(rollout.index, rollout.counter, self.tape_len, key, self.shape, fresh_after)
+        pairs = sample_pairs(rollout.index, rollout.counter, self.tape_len, key, self.shape, fresh_after)
+        if self.labels:
+            flat = pairs.usable.reshape(-1)
+            kept = flat & (jnp.cumsum(flat.astype(jnp.int32)) <= self.labels)
+            pairs = pairs._replace(usable=kept.reshape(pairs.usable.shape))
+        return pairs
 
     def to_label(self, pairs: PairSample) -> Optional[jax.Array]:
-        """Which pairs a host judge is asked about: with P only the usable ones (each pair is kept,
-        so each is labelled once); `None` = every pair (the labels of unusable ones are masked)."""
-        return pairs.usable if self.buffer else None
+        """Which pairs a host judge is asked about: with P (each pair is kept, so each is labelled
+        once) or a PREF_LABELS budget only the usable ones; `None` = every pair (the labels of
+        unusable ones are masked)."""
+        return pairs.usable if self.buffer or self.labels else None
 
     def add(self, pref: PrefState, rollout: RolloutState, key: jax.Array, pairs: PairSample,
             p_a_better: jax.Array, valid: jax.Array):

@@ -121,6 +121,19 @@ def test_host_judge_labels_each_pair_once(trained):
     assert 0 < len(judged) < ITERS                                 # no call in iterations without new pairs
 
 
+def test_a_labelling_budget_bounds_the_pairs_judged_per_iteration(counting_rule_judge):
+    """PREF_LABELS=3: the host judge is asked about at most 3 pairs per iteration, each added to P
+    once; the reward model still trains on P's pairs in every later iteration."""
+    JUDGED.clear()
+    runner = Runner(parse_overrides(BASE + [f"TOTAL_STEPS={ITERS * 4 * ROLL}", "JUDGE=counting_rule",
+                                            "PREF_LABELS=3"]))
+    _, metrics = jax.device_get(runner.run_iterations(runner.init(runner.keys()), ITERS))
+    added = metrics["pref/added"][0]
+    assert JUDGED and max(JUDGED) <= 3 and sum(JUDGED) == added.sum()
+    assert (added <= 3).all() and (added == 3).any()
+    assert (metrics["rm/valid_pairs"][0][np.cumsum(added) > 0] > 0).all()
+
+
 def test_pref_buffer_config_checks():
     with pytest.raises(ConfigError, match="PREF_BUFFER"):
         parse_overrides(BASE + ["PREF_BUFFER=7"])              # below RM_STEPS * RM_PAIRS = 8 new pairs
@@ -128,6 +141,10 @@ def test_pref_buffer_config_checks():
         parse_overrides(BASE + ["PREF_BUFFER=-1"])
     with pytest.raises(ConfigError, match="PREF_NEW"):
         parse_overrides(BASE + ["PREF_NEW=old"])
+    with pytest.raises(ConfigError, match="PREF_LABELS=9"):
+        parse_overrides(BASE + ["PREF_LABELS=9"])              # more than the 8 pairs drawn per iteration
+    with pytest.raises(ConfigError, match="PREF_LABELS=-1"):
+        parse_overrides(BASE + ["PREF_LABELS=-1"])
 
 
 def test_stagger_decorrelates_episode_phases():
