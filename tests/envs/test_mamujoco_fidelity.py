@@ -108,9 +108,10 @@ def native_trajectory(name, steps=STEPS, seed=0):
 
 
 # Known failure (measured 2026-12-18): Ant's MJX one step misses mamujoco_v1 (obs median fine,
-# p99 0.15 on agent 0's observation); not yet diagnosed (suspects: MJX's contacts or
-# rne_postconstraint against MuJoCo C's cfrc_ext). Native Ant matches bit for bit.
-MJX_KNOWN_FAILURES = {"ant_2x4": "Ant MJX one step: obs p99 0.15 off mamujoco_v1, not diagnosed"}
+# p99 0.15 on agent 0's observation). MJX's own departure, at the feet's frictional contacts
+# (pyramidal cone; frictionless or elliptic-cone contacts agree): benchmarks/ant_mjx_diagnosis.py,
+# docs/envs.md. Native Ant matches bit for bit.
+MJX_KNOWN_FAILURES = {"ant_2x4": "Ant MJX one step: obs p99 0.15 off mamujoco_v1 (MJX's pyramidal-cone contacts)"}
 
 
 # The MJX one steps of the known failures (Ant's MJX compile is the longest here, ~2 min on 2 cores)
