@@ -78,7 +78,7 @@ def _host_labels(trainer: Trainer, state: TrainState, pairs):
     shape = ret_a.shape
     flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[len(shape):])  # noqa: E731
     inputs = [flat(x) for x in (feats_a, feats_b, ret_a, ret_b)]
-    asked = trainer.prefs.to_label(pairs)   # with P, only usable pairs go to the judge (each labelled once)
+    asked = trainer.prefs.to_label(pairs)   # with P or PREF_LABELS only the usable pairs go to the judge
     if asked is not None:
         keep = np.asarray(jax.device_get(asked)).reshape(-1)
         p, valid = np.full(keep.shape, 0.5, np.float32), np.zeros(keep.shape, bool)

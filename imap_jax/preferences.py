@@ -190,10 +190,6 @@ class PreferenceStage:
                    new_pairs=config.pref_new, labels=config.pref_labels, warmup=config.rm_warmup,
                    uses_preferences=uses_preferences)
 
-    @property
-    def uses_buffer(self) -> bool:
-        return self.buffer > 0
-
     def init(self, tape: EpisodeTape, index: EpisodeIndex) -> PrefState:
         """An empty P (when on) and a zero warm-up count (when on)."""
         buffer = pref_buffer_init(tape, index, self.buffer, self.episode_length) if self.buffer else ()
