@@ -54,7 +54,7 @@ from envs.combat import features as combat_features
 from imap_jax.config import Config
 from imap_jax.judges import registry
 from imap_jax.judges.base import Judge
-from imap_jax.judges.llm import LLM_CACHE_OFF
+from imap_jax.judges.settings import LLM_CACHE_OFF, JudgeSettings
 
 OUTCOMES = ("a", "tie", "b")
 DEFAULT_MARGIN = 0.05
@@ -261,13 +261,13 @@ def build_judge(name: str, env, args: argparse.Namespace) -> Judge:
     """The judge `name` (`llm:<form>` for an LLM prompt form) as training builds it; an LLM judge
     with `--llm-form` or `--llm-on-tie half` through `llm.judge_factory`'s options."""
     base, _, form = name.partition(":")
-    config = judge_config(args.env, base, args)
+    settings = JudgeSettings.of(judge_config(args.env, base, args))
     if base == "llm" and (form or args.llm_on_tie != "rule"):
         from imap_jax.judges import llm
 
-        judge = llm.judge_factory(env, config, form=form or None, on_tie=args.llm_on_tie)
+        judge = llm.judge_factory(env, settings, form=form or None, on_tie=args.llm_on_tie)
     else:
-        judge = registry.get_judge(base, env, config)
+        judge = registry.get_judge(base, env, settings)
     if base == "llm":  # a measurement waits for every answer (training cuts a batch at 600 s)
         judge.fn.batch_timeout_s = args.llm_batch_timeout
     return judge

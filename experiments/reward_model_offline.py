@@ -35,7 +35,7 @@ import envs  # noqa: E402
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
 from imap_jax import algorithms, networks  # noqa: E402
 from imap_jax.config import parse_overrides  # noqa: E402
-from imap_jax.reward_model import discounted_sum  # noqa: E402
+from imap_jax.reward_model import RewardModelSettings, discounted_sum  # noqa: E402
 from imap_jax.rollout import gather_episodes  # noqa: E402
 from imap_jax.train import Trainer  # noqa: E402
 
@@ -72,7 +72,8 @@ def collect_episodes(config, num_episodes: int, key):
 def fit(config, data, steps: int, report: int, key):
     """Fit one reward model on the training split; yields `(step, stats dict)` every `report` steps."""
     env = envs.make(config.env, reward="sparse", **config.env_kwargs)
-    source = algorithms.make_reward_source(algorithms.VARIANTS["imap"], env, config)
+    source = algorithms.make_reward_source(algorithms.get_variant("imap"), env, RewardModelSettings.of(config),
+                                           config.gamma, config.share_params)
     num = data.sparse_return.shape[0]
     num_train = int(num * (1 - HELD_OUT))
     take = lambda ids: jax.tree_util.tree_map(lambda x: x[ids], data)  # noqa: E731

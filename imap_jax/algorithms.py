@@ -5,8 +5,9 @@
 The training loop (`train.py`) reads these fields and never branches on variant names:
 - `env_reward`: which reward the env emits ('sparse' for every sparse-reward method; the judges
   always see the episode's summed env reward).
-- `reward_source` picks an entry of `REWARD_SOURCES`: a factory `(env, config) -> RewardSource`
-  (the protocol below: `init`, `update_step` and `rewards`, the same arguments for every source).
+- `reward_source` picks an entry of `REWARD_SOURCES`: a factory `(env, settings, gamma,
+  share_params) -> RewardSource` (`settings`: the `reward_model.RewardModelSettings`; the protocol
+  below: `init`, `update_step` and `rewards`, the same arguments for every source).
 - `advantage`: 'global' (every actor gets A_tot) or 'local' (actor i gets A^loc_i; needs a source
   with local rewards).
 - `policy_loss` picks an entry of `ppo.POLICY_LOSSES`.
@@ -24,7 +25,8 @@ import jax
 import jax.numpy as jnp
 
 from imap_jax.bt_reward_model import BTRewardModel
-from imap_jax.reward_model import IPLRewardModel, RewardOut
+from imap_jax.keys import ConfigError
+from imap_jax.reward_model import IPLRewardModel, RewardModelSettings, RewardOut
 from imap_jax.rollout import EpisodeBatch, Transition
 
 
@@ -86,11 +88,11 @@ class EnvRewardSource:
         return RewardOut(traj.reward, None, None, None, jnp.zeros_like(traj.reward))
 
 
-REWARD_SOURCES: Dict[str, Callable[[Any, Any], RewardSource]] = {
-    "sparse": lambda env, config: EnvRewardSource(),
-    "dense": lambda env, config: EnvRewardSource(),
+REWARD_SOURCES: Dict[str, Callable[[Any, RewardModelSettings, float, bool], RewardSource]] = {
+    "sparse": lambda env, settings, gamma, share_params: EnvRewardSource(),
+    "dense": lambda env, settings, gamma, share_params: EnvRewardSource(),
     "implicit_ipl": IPLRewardModel,
-    "learned_bt": BTRewardModel,
+    "learned_bt": lambda env, settings, gamma, share_params: BTRewardModel(env, settings),
 }
 
 _ALL = (
@@ -111,8 +113,16 @@ _ALL = (
 VARIANTS: Dict[str, Variant] = {v.name: v for v in _ALL}
 
 
-def make_reward_source(variant: Variant, env, config) -> RewardSource:
-    """Instantiate the variant's reward source."""
+def get_variant(name: str) -> Variant:
+    """The variant `ALGO=name`; ConfigError naming the known ones (the one check of the name)."""
+    if name not in VARIANTS:
+        raise ConfigError(f"ALGO={name} is unknown; choose one of {', '.join(sorted(VARIANTS))}.")
+    return VARIANTS[name]
+
+
+def make_reward_source(variant: Variant, env, settings: RewardModelSettings, gamma: float,
+                       share_params: bool) -> RewardSource:
+    """Instantiate the variant's reward source (GAMMA: the MDP's discount; SHARE_PARAMS)."""
     if variant.reward_source not in REWARD_SOURCES:
         raise KeyError(f"reward source {variant.reward_source!r} of ALGO={variant.name} is not registered")
-    return REWARD_SOURCES[variant.reward_source](env, config)
+    return REWARD_SOURCES[variant.reward_source](env, settings, gamma, share_params)

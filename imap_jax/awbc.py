@@ -24,6 +24,7 @@ objective). The importance ratio, clipping and advantages are not used.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -32,9 +33,10 @@ MAX_WEIGHT = 100.0  # IQL / OMIGA-style clip of the exponentiated advantage
 NORM_EPS = 1e-8
 
 
-def temperature(config) -> float:
-    """AWBC_BETA, or BETA (the Extreme-V temperature; the paper's one beta) when it is None."""
-    return config.beta if config.awbc_beta is None else config.awbc_beta
+def temperature(awbc_beta: Optional[float], beta: float) -> float:
+    """The weights' temperature: AWBC_BETA, or BETA (the Extreme-V temperature; the paper's one
+    beta) when AWBC_BETA is None."""
+    return beta if awbc_beta is None else awbc_beta
 
 
 def normalize_q_minus_v(q_minus_v: jax.Array) -> jax.Array:
@@ -49,12 +51,12 @@ def awbc_weights(q_minus_v: jax.Array, beta: float, max_weight: float = MAX_WEIG
     return jnp.exp(jnp.minimum(z, math.log(max_weight)))
 
 
-def awbc_actor_loss(log_prob, entropy, batch, config):
+def awbc_actor_loss(log_prob, entropy, batch, settings, beta: float):
     """Weighted behaviour cloning of every agent's own action. `log_prob, entropy [B, N]`,
-    `batch.q_minus_v [B]`; returns `(loss, metrics)`."""
-    beta = temperature(config)
+    `batch.q_minus_v [B]`, `settings.ent_coef` (PPOSettings), weights at the temperature `beta`
+    (`temperature(AWBC_BETA, BETA)`, bound by the trainer); returns `(loss, metrics)`."""
     weight = awbc_weights(batch.q_minus_v, beta)
-    per_agent = weight[:, None] * log_prob + config.ent_coef * entropy
+    per_agent = weight[:, None] * log_prob + settings.ent_coef * entropy
     loss = -jnp.mean(jnp.sum(per_agent, axis=-1))
     metrics = {
         "ppo/actor_loss": loss,

@@ -73,11 +73,12 @@ class BTRewardModel:
     has_local = False
     uses_transitions = False
 
-    def __init__(self, env, config, ensemble_size: int = ENSEMBLE_SIZE):
+    def __init__(self, env, settings, ensemble_size: int = ENSEMBLE_SIZE):
+        """`settings`: a `reward_model.RewardModelSettings` (its RM_HIDDEN and RM_LR)."""
         self.env = env
         self.ensemble_size = ensemble_size
-        self.net = BTMember((config.rm_hidden, config.rm_hidden))
-        self.tx = optax.adam(config.rm_lr)
+        self.net = BTMember((settings.rm_hidden, settings.rm_hidden))
+        self.tx = optax.adam(settings.rm_lr)
         width = env.num_actions if env.discrete else env.action_size
         self.input_size = env.state_size + env.num_agents * width
 

@@ -4,6 +4,16 @@ one `KEY=value` parser, `key_value`, serves every command: train, sweep, eval, e
 
     cfg = parse_overrides(["ENV=halfcheetah", "ALGO=imap", "SEEDS=5"])   # -> Config
     cfg.num_iterations, cfg.batch_size, cfg.num_minibatches               # derived, computed once
+    ppo.PPOSettings.of(cfg)                                               # one stage's keys
+
+Sections. Each stage keeps its keys beside its code, in a `keys.Section` that checks its own
+values: `ppo.PPOSettings`, `networks.NetworkSettings`, `reward_model.RewardModelSettings`,
+`preferences.PreferenceSettings`, `judges.settings.JudgeSettings`. `Config` inherits every
+section's fields and adds the run's own (what to run, the rollout, the returns' GAMMA /
+GAE_LAMBDA / LOCAL_DELTA, SHARE_PARAMS, the host loop), so the keys stay one flat namespace (the
+CLI, config.json, `Config.replace`, RESUME of existing run folders); it fills the per-family
+defaults, runs every section's `check`, the checks across sections, and looks ALGO and JUDGE up
+in their registries. The trainer hands each stage its section, which holds nothing else.
 
 Fields left at `None` take the paper's defaults for the env family (Appendix C, Table
 "Key hyperparameters"): MaMuJoCo lr 3e-4, minibatch 512, MLP 2x256; the combat grid lr 5e-4,
@@ -18,14 +28,20 @@ says what to change. Keys prefixed `ENV_` are passed to
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import envs
 from envs.core import OptionError, UnknownOptionError
+from imap_jax import algorithms
+from imap_jax.judges import registry
+from imap_jax.judges.settings import JudgeSettings
 # ConfigError and the KEY=value parser live in the bottom module imap_jax.keys; imported from here too
-from imap_jax.keys import ConfigError, key_value, split_keys  # noqa: F401
+from imap_jax.keys import ConfigError, convert, key_value, need, split_keys  # noqa: F401
+from imap_jax.networks import NetworkSettings
+from imap_jax.ppo import PPOSettings
+from imap_jax.preferences import PreferenceSettings
+from imap_jax.reward_model import RewardModelSettings
 
 COMBAT_FAMILY = "envs.combat"
 ENV_PREFIX = "env_"
@@ -36,15 +52,17 @@ FAMILY_DEFAULTS: Dict[str, Dict[str, Any]] = {
     "combat": {"lr": 5e-4, "minibatch_size": 256, "hidden": 128},
 }
 
-
 # ADV_NORM was a boolean; old configs (true/false) still load
 ADV_NORM_ALIASES = {"true": "joint", "false": "none", "1": "joint", "0": "none"}
-ADV_NORM_MODES = ("joint", "per_agent", "none")
+
+# every stage's section, in the order their checks run
+SECTIONS = (PPOSettings, NetworkSettings, RewardModelSettings, PreferenceSettings, JudgeSettings)
 
 
 @dataclass(frozen=True)
-class Config:
-    """Every knob of a run. CLI keys are the field names in any case (`TOTAL_STEPS=1e6`)."""
+class Config(PPOSettings, NetworkSettings, RewardModelSettings, PreferenceSettings, JudgeSettings):
+    """Every knob of a run: the sections' keys (inherited) and the run's own below. CLI keys are
+    the field names in any case (`TOTAL_STEPS=1e6`)."""
 
     # what to run
     env: str = "halfcheetah"
@@ -56,67 +74,15 @@ class Config:
     # rollout
     num_envs: int = 64
     rollout_len: int = 128
-    # PPO (Appendix C)
-    lr: Optional[float] = None
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    value_clip: float = 0.2
-    ent_coef: float = 0.01
-    value_coef: float = 1.0
-    epochs: int = 10
-    minibatch_size: Optional[int] = None
-    max_grad_norm: float = 10.0
-    adv_norm: str = "joint"     # joint (one mean/std over agents) | per_agent | none; true/false = joint/none
-    value_norm: bool = True
-    # networks
-    actor: str = "mlp"
-    hidden: Optional[int] = None
-    gru_hidden: int = 128  # ACTOR=gru: the GRU's hidden-state width (the paper's 128)
-    rnn_chunk: int = 0     # ACTOR=gru: PPO replays chunks of this many steps from the rollout's stored hidden states (MAPPO's data_chunk_length); 0 = whole rollouts per env
-    share_params: bool = True
-    log_std_init: float = -0.5
-    # IPL reward model
-    rm_lr: float = 3e-4
-    rm_hidden: int = 128  # not in the paper; 256 costs ~3x the update time on CPU (docs/trainer.md)
-    rm_steps: int = 4
-    rm_pairs: int = 8
-    rm_tau: float = 0.005       # Polyak rate of the reward model's target q/v (XQL); 1 = Algorithm 1 literal
-    rm_input_norm: bool = True  # LayerNorm on q_i / v_i inputs (not in the paper)
-    rm_out_scale: float = 0.01  # q_i / v_i output-layer init scale: implicit rewards start near 0
-    rm_v_data: str = "rollout"  # V-step data: "rollout" (collected transitions D, the paper) | "pairs"
-    rm_warmup: int = 0          # PPO reads the env's sparse reward until the reward model has been trained
-    #                             on this many labelled pairs (per seed); 0 = off, Algorithm 1 as written
-    #                             (not in the paper; docs/trainer.md, "Before the first preference")
-    beta: float = 2.0
-    awbc_beta: Optional[float] = None  # Online-IPL's AWBC weight temperature; None = BETA (the paper's one beta)
-    awbc_norm: bool = False     # Online-IPL: Q_tot - V_tot over its rollout-batch std before the temperature
-    chi2_coef: float = 0.5
-    local_chi2_coef: float = 0.0
-    ev_clip: float = 7.0
-    mixer: str = "linear"
-    mixer_eps: float = 0.01
-    local_delta: str = "exact"
     buffer_episodes: Optional[int] = None
     tape_len: Optional[int] = None
-    # preferences
-    pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
-    #                             (0 by default: P trained worse in a short check, docs/trainer.md)
-    pref_new: str = "recent"    # P's new pairs: recent (any two usable episodes, as without P) | fresh (one of this rollout)
-    pref_labels: int = 0        # new pairs labelled per iteration, at most (the first usable ones); 0 = all RM_STEPS*RM_PAIRS
-    pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
     stagger: bool = False       # random warm-up steps per env at init: episode phases decorrelated
-    judge: str = "rule"
-    ties: str = "drop"
+    # returns and advantages (GAMMA is the MDP's discount: the critic's, and the reward model's)
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    local_delta: str = "exact"
+    share_params: bool = True   # one set of weights for every agent: actors, critic inputs, q_i / v_i
     split_update: bool = False
-    # JUDGE=llm (imap_jax/judges/llm.py): a key left at None takes the environment variable of the
-    # same name, else the judge's default, here, once; config.json keeps it, so RESUME asks the same judge
-    llm_url: Optional[str] = None          # OpenAI-compatible server, e.g. http://127.0.0.1:8000
-    llm_model: Optional[str] = None        # the model name it serves (part of the cache key)
-    llm_cache: Optional[str] = None        # answer cache (JSON lines); default <OUT_DIR>/llm_judge_cache.jsonl; off: in memory
-    llm_concurrency: Optional[int] = None  # requests in flight (default 8)
-    llm_timeout_s: Optional[float] = None  # per request (default 30)
-    llm_form: Optional[str] = None         # prompt form (llm_forms.FORMS); default follows the model: rating for Gemma 3 270M, else chat
     # host loop
     chunk_iters: int = 10
     out_dir: str = "runs"
@@ -145,51 +111,39 @@ class Config:
                 set_(key, value)
         set_("batch_size", self.num_envs * self.rollout_len)
         set_("adv_norm", ADV_NORM_ALIASES.get(str(self.adv_norm).lower(), self.adv_norm))
-        self._fill_llm_settings(set_)
+        for key, value in JudgeSettings.of(self).filled(self.out_dir).items():
+            set_(key, value)
         self._validate()
         set_("num_minibatches", self.batch_size // self.minibatch_size)
         set_("num_iterations", self.total_steps // self.batch_size)
 
     def _validate(self) -> None:
-        from imap_jax import algorithms  # registries, imported late (cycle-free)
-        from imap_jax.judges import registry
-
-        def need(ok: bool, message: str):
-            if not ok:
-                raise ConfigError(message)
-
-        need(self.algo in algorithms.VARIANTS,
-             f"ALGO={self.algo} is unknown; choose one of {', '.join(sorted(algorithms.VARIANTS))}.")
-        need(self.judge in registry.judge_names(),
-             f"JUDGE={self.judge} is unknown; choose one of {', '.join(registry.judge_names())}.")
-        for key in ("seeds", "num_envs", "rollout_len", "epochs", "minibatch_size", "hidden",
-                    "gru_hidden", "rm_hidden", "rm_steps", "rm_pairs", "chunk_iters", "ckpt_every",
-                    "ckpt_keep"):
+        """The registries' lookups, each section's own checks, then the run's and those across
+        sections (one sentence each, naming the key)."""
+        variant = algorithms.get_variant(self.algo)
+        registry.get_factory(self.judge)
+        for section in SECTIONS:
+            section.of(self).check()
+        for key in ("seeds", "num_envs", "rollout_len", "chunk_iters", "ckpt_every", "ckpt_keep"):
             need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
-        for key in ("lr", "rm_lr", "rm_out_scale", "clip_eps", "beta", "max_grad_norm", "mixer_eps", "ev_clip",
-                    "loss_limit"):
-            need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
-        for key in ("ent_coef", "value_coef", "chi2_coef", "local_chi2_coef", "value_clip"):
-            need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
-        need(self.rm_v_data in ("pairs", "rollout"),
-             f"RM_V_DATA={self.rm_v_data} is unknown; choose pairs or rollout.")
+        need(self.loss_limit > 0, f"LOSS_LIMIT={self.loss_limit} must be positive.")
+        need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
+        need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")
+        need(self.local_delta in ("exact", "paper"),
+             f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
+        for size_key in ("buffer_episodes", "tape_len"):
+            value = getattr(self, size_key)
+            need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")
+        # across sections: the rollout batch against PPO's minibatches, the GRU's replay, the V-step
         need(self.rm_v_data != "rollout" or self.batch_size >= self.rm_steps,
              f"RM_V_DATA=rollout splits the NUM_ENVS*ROLLOUT_LEN={self.batch_size} collected steps into "
              f"RM_STEPS={self.rm_steps} V-step minibatches; lower RM_STEPS to at most {self.batch_size}.")
-        need(self.rm_warmup >= 0, f"RM_WARMUP={self.rm_warmup} must be >= 0 (0 = off).")
-        need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
-        need(0.0 <= self.gamma < 1.0, f"GAMMA={self.gamma} must be in [0, 1).")
-        need(0.0 <= self.gae_lambda <= 1.0, f"GAE_LAMBDA={self.gae_lambda} must be in [0, 1].")
         need(self.batch_size % self.minibatch_size == 0,
              f"MINIBATCH_SIZE={self.minibatch_size} does not divide the batch "
              f"NUM_ENVS*ROLLOUT_LEN={self.batch_size}; pick a divisor of {self.batch_size}.")
         need(self.total_steps >= self.batch_size,
              f"TOTAL_STEPS={self.total_steps} is below one iteration ({self.batch_size} steps); "
              f"raise it or lower NUM_ENVS*ROLLOUT_LEN.")
-        need(self.actor in ("mlp", "gru"), f"ACTOR={self.actor} is unknown; choose mlp or gru.")
-        need(self.rnn_chunk >= 0, f"RNN_CHUNK={self.rnn_chunk} must be >= 0 (0 = replay whole rollouts).")
-        need(self.rnn_chunk == 0 or self.actor == "gru",
-             f"RNN_CHUNK={self.rnn_chunk} sets the recurrent actor's replay chunks; it needs ACTOR=gru.")
         num_mb = self.batch_size // self.minibatch_size   # num_minibatches is derived after validation
         if self.actor == "gru" and self.rnn_chunk:
             need(self.rollout_len % self.rnn_chunk == 0,
@@ -208,41 +162,19 @@ class Config:
                  f"(NUM_ENVS*ROLLOUT_LEN/MINIBATCH_SIZE) must divide NUM_ENVS={self.num_envs}; set "
                  f"MINIBATCH_SIZE to ROLLOUT_LEN={self.rollout_len} times a divisor of NUM_ENVS "
                  f"({', '.join(str(self.rollout_len * k) for k in divisors)}), or set RNN_CHUNK.")
-        need(self.mixer in ("linear", "hyper"), f"MIXER={self.mixer} is unknown; choose linear or hyper.")
-        need(self.local_delta in ("exact", "paper"),
-             f"LOCAL_DELTA={self.local_delta} is unknown; choose exact or paper.")
-        need(self.ties in ("drop", "half"), f"TIES={self.ties} is unknown; choose drop or half.")
-        self._check_env_options()
+        self._check_env_options(variant)
+        # across sections and the registry: Online-IPL's policy-loss keys need its loss
         awbc_set = self.awbc_beta is not None or self.awbc_norm
-        need(not awbc_set or algorithms.VARIANTS[self.algo].policy_loss == "awbc",
+        need(not awbc_set or variant.policy_loss == "awbc",
              f"AWBC_BETA / AWBC_NORM set the advantage-weighted BC of Online-IPL; ALGO={self.algo} has no "
              f"such loss (use ALGO=online_ipl, or leave them unset).")
-        need(self.awbc_beta is None or self.awbc_beta > 0, f"AWBC_BETA={self.awbc_beta} must be positive.")
-        need(self.pref_new in ("recent", "fresh"), f"PREF_NEW={self.pref_new} is unknown; choose recent or fresh.")
-        need(self.adv_norm in ADV_NORM_MODES,
-             f"ADV_NORM={self.adv_norm} is unknown; choose {', '.join(ADV_NORM_MODES)}.")
-        need(self.pref_gamma is None or 0.0 < self.pref_gamma <= 1.0,
-             f"PREF_GAMMA={self.pref_gamma} must be in (0, 1] (1 = undiscounted BT logit).")
-        new_pairs = self.rm_steps * self.rm_pairs
-        need(self.pref_buffer >= 0, f"PREF_BUFFER={self.pref_buffer} must be >= 0 (0 = off).")
-        need(0 <= self.pref_labels <= new_pairs,
-             f"PREF_LABELS={self.pref_labels} must be between 0 (every drawn pair) and the "
-             f"RM_STEPS*RM_PAIRS={new_pairs} pairs drawn per iteration.")
-        need(self.pref_buffer == 0 or self.pref_buffer >= new_pairs,
-             f"PREF_BUFFER={self.pref_buffer} is smaller than the RM_STEPS*RM_PAIRS={new_pairs} pairs "
-             f"labelled per iteration; set PREF_BUFFER=0 (off) or at least {new_pairs}.")
-        for size_key in ("buffer_episodes", "tape_len"):
-            value = getattr(self, size_key)
-            need(value is None or value >= 2, f"{size_key.upper()}={value} must be at least 2.")
 
-    def _check_env_options(self) -> None:
+    def _check_env_options(self, variant: algorithms.Variant) -> None:
         """Every `ENV_*` key against the env family's options (`envs.check_options`: names, types,
         ranges), here, before a run folder exists or anything is built; one sentence naming the key."""
-        from imap_jax import algorithms
-
         if "reward" in self.env_kwargs:   # train.Trainer builds the env with the reward ALGO needs
             raise ConfigError(f"ENV_REWARD={_shown(self.env_kwargs['reward'])} cannot be set: ALGO={self.algo} "
-                              f"trains on the env's {algorithms.VARIANTS[self.algo].env_reward} reward "
+                              f"trains on the env's {variant.env_reward} reward "
                               f"(ALGO=dense_mappo on the dense one); drop ENV_REWARD.")
         try:
             envs.check_options(self.env, **self.env_kwargs)
@@ -255,43 +187,6 @@ class Config:
         except (TypeError, ValueError) as err:   # a family check that names no option
             keys = " ".join(f"ENV_{k.upper()}={_shown(v)}" for k, v in self.env_options)
             raise ConfigError(f"{keys} cannot be used with ENV={self.env}: {err}.") from None
-
-    def _fill_llm_settings(self, set_) -> None:
-        """JUDGE=llm: each LLM_* key left at None takes `$LLM_*`, else the judge's default
-        (`llm.SETTINGS`); then every LLM_* key set is checked, whatever the judge."""
-        if self.judge == "llm":
-            from imap_jax.judges import llm
-
-            for key, (variable, default) in llm.SETTINGS.items():
-                text = os.environ.get(variable, "").strip()
-                if getattr(self, key) is None:
-                    try:
-                        value = _convert(text, default, key) if text else None
-                    except ConfigError as err:
-                        raise ConfigError(f"the environment variable {err}") from None
-                    set_(key, default if value is None else value)
-            if self.llm_cache is None:
-                set_("llm_cache", os.path.join(self.out_dir, llm.CACHE_FILE))
-            if self.llm_form is None:   # the model's measured best (a config.json from before the key too)
-                from imap_jax.judges.llm_forms import default_form
-
-                set_("llm_form", default_form(self.llm_model))
-        if self.llm_form is not None:   # the judges' own lookup, its error as one config line
-            from imap_jax.judges.llm_forms import get_form
-
-            try:
-                get_form(self.llm_form)
-            except ValueError as err:
-                raise ConfigError(f"LLM_FORM={self.llm_form} is unknown: {err}.") from None
-        for key, ok, rule in (
-                ("llm_url", lambda v: v.startswith(("http://", "https://")), "must start with http:// or https://"),
-                ("llm_model", bool, "must name a model"),
-                ("llm_cache", bool, "must be a file path"),
-                ("llm_concurrency", lambda v: v >= 1, "must be at least 1"),
-                ("llm_timeout_s", lambda v: v > 0, "must be positive")):
-            value = getattr(self, key)
-            if value is not None and not ok(value):
-                raise ConfigError(f"{key.upper()}={value} {rule}.")
 
     # -- helpers -----------------------------------------------------------------------------
     @property
@@ -324,31 +219,8 @@ class Config:
 def _convert(text: str, default: Any, name: str) -> Any:
     """Parse `text` into the type of the field `name` (whose default is `default`)."""
     hints = {f.name: f.type for f in dataclasses.fields(Config)}
-    hint = str(hints[name])
-    lowered = text.strip().lower()
-    if lowered in ("none", "null", "") and "Optional" in hint:
-        return None
-    if "bool" in hint:
-        if lowered in ("1", "true", "yes", "on"):
-            return True
-        if lowered in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{name.upper()}={text} is not a boolean; use true or false.")
-    try:
-        if "int" in hint:
-            number = float(text)  # accepts 1e6
-            if number != int(number):
-                raise ValueError
-            return int(number)
-        if "float" in hint:
-            return float(text)
-    except ValueError:
-        if default is None:   # a per-family default: show a number, and how to ask for the default
-            example = FAMILY_DEFAULTS["continuous"].get(name, 128)
-            raise ConfigError(f"{name.upper()}={text} is not a number; give e.g. {name.upper()}={example}, "
-                              f"or {name.upper()}=none for the default.") from None
-        raise ConfigError(f"{name.upper()}={text} is not a number; give e.g. {name.upper()}={default}.") from None
-    return text.strip()
+    return convert(text, str(hints[name]), default, name,
+                   example=FAMILY_DEFAULTS["continuous"].get(name, 128))
 
 
 def _shown(value: Any) -> str:

@@ -22,9 +22,13 @@ own weights (`nn.vmap` over the agent axis).
 The actors' distributions are distrax's (`gaussian`, `categorical`): a diagonal `Normal` over the
 padded `[N, A]` action vector whose log-density and entropy are summed over each agent's own
 entries, and a `Categorical` over the masked logits.
+
+Settings: `NetworkSettings` (ACTOR, HIDDEN, GRU_HIDDEN, RNN_CHUNK, LOG_STD_INIT); `make_policy`
+builds the actors of a run from them (the trainer's, and a saved run's, `imap_jax.policy`).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Tuple
 
 import distrax
@@ -33,7 +37,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imap_jax.keys import Section, need
+
 MASKED_LOGIT = -1e9
+ACTORS = ("mlp", "gru")
+
+
+@dataclass(frozen=True)
+class NetworkSettings(Section):
+    """The actors' and the critic's keys. `hidden` left at None takes the env family's default
+    (the Config fills it: MaMuJoCo 2x256, the combat grid 128)."""
+
+    actor: str = "mlp"
+    hidden: Optional[int] = None
+    gru_hidden: int = 128  # ACTOR=gru: the GRU's hidden-state width (the paper's 128)
+    rnn_chunk: int = 0     # ACTOR=gru: PPO replays chunks of this many steps from the rollout's stored hidden states (MAPPO's data_chunk_length); 0 = whole rollouts per env
+    log_std_init: float = -0.5
+
+    def check(self) -> None:
+        need(self.actor in ACTORS, f"ACTOR={self.actor} is unknown; choose mlp or gru.")
+        for key in ("hidden", "gru_hidden"):
+            need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
+        need(self.rnn_chunk >= 0, f"RNN_CHUNK={self.rnn_chunk} must be >= 0 (0 = replay whole rollouts).")
+        need(self.rnn_chunk == 0 or self.actor == "gru",
+             f"RNN_CHUNK={self.rnn_chunk} sets the recurrent actor's replay chunks; it needs ACTOR=gru.")
 
 
 def _orth(scale: float):
@@ -444,3 +471,10 @@ def sequence_log_prob_entropy(policy: Policy, params, carry0, obs, avail, action
 
     _, (log_prob, entropy) = jax.lax.scan(body, carry0, (obs, avail, first, action))
     return log_prob, entropy
+
+
+def make_policy(env, settings: NetworkSettings, shared: bool) -> Policy:
+    """The actors of a run on `env`: HIDDEN x 2 layers, the GRU of ACTOR=gru, agents' weights
+    shared with `shared` (SHARE_PARAMS)."""
+    gru_hidden = settings.gru_hidden if settings.actor == "gru" else None
+    return Policy(env, (settings.hidden, settings.hidden), shared, settings.log_std_init, gru_hidden)

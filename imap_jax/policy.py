@@ -42,10 +42,8 @@ from imap_jax.checkpoint import ACTOR_FILE, load_actor
 
 
 def policy_network(config, env) -> networks.Policy:
-    """The actor network of a run's config on `env` (the same construction as `train.Trainer`)."""
-    gru_hidden = config.gru_hidden if config.actor == "gru" else None
-    return networks.Policy(env, (config.hidden, config.hidden), config.share_params,
-                           config.log_std_init, gru_hidden)
+    """The actor network of a run's config on `env` (the construction `train.Trainer` uses)."""
+    return networks.make_policy(env, networks.NetworkSettings.of(config), config.share_params)
 
 
 def make_policy_fn(network: networks.Policy, params):

@@ -22,10 +22,14 @@ sequences of L steps, each replayed from the hidden state the rollout stored at 
 by the collecting parameters, as in MAPPO), and the chunks are shuffled and grouped instead of the
 envs: the same minibatch sizes with L sequential steps per replay instead of T. The losses then
 see the group's `T * E / num_minibatches` steps flattened, exactly as in the feed-forward case.
+
+Settings: `PPOSettings` (LR, CLIP_EPS, ..., ADV_NORM, VALUE_NORM, and Online-IPL's AWBC_BETA /
+AWBC_NORM, its policy loss's keys), the keys this stage reads and nothing else.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, NamedTuple
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, NamedTuple, Optional
 
 import chex
 import jax
@@ -33,10 +37,43 @@ import jax.numpy as jnp
 import optax
 
 from imap_jax.awbc import awbc_actor_loss
+from imap_jax.keys import Section, need
 from imap_jax.networks import sequence_log_prob_entropy
 
 ADV_EPS = 1e-8
 VAR_EPS = 1e-5
+ADV_NORM_MODES = ("joint", "per_agent", "none")
+
+
+@dataclass(frozen=True)
+class PPOSettings(Section):
+    """PPO's keys (Appendix C). `lr` and `minibatch_size` left at None take the env family's
+    default (the Config fills them: MaMuJoCo 3e-4 / 512, the combat grid 5e-4 / 256)."""
+
+    lr: Optional[float] = None
+    clip_eps: float = 0.2
+    value_clip: float = 0.2
+    ent_coef: float = 0.01
+    value_coef: float = 1.0
+    epochs: int = 10
+    minibatch_size: Optional[int] = None
+    max_grad_norm: float = 10.0
+    adv_norm: str = "joint"     # joint (one mean/std over agents) | per_agent | none; true/false = joint/none
+    value_norm: bool = True
+    # Online-IPL's policy loss (imap_jax/awbc.py)
+    awbc_beta: Optional[float] = None  # its AWBC weight temperature; None = BETA (the paper's one beta)
+    awbc_norm: bool = False     # Q_tot - V_tot over its rollout-batch std before the temperature
+
+    def check(self) -> None:
+        for key in ("epochs", "minibatch_size"):
+            need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
+        for key in ("lr", "clip_eps", "max_grad_norm"):
+            need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
+        for key in ("ent_coef", "value_coef", "value_clip"):
+            need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
+        need(self.adv_norm in ADV_NORM_MODES,
+             f"ADV_NORM={self.adv_norm} is unknown; choose {', '.join(ADV_NORM_MODES)}.")
+        need(self.awbc_beta is None or self.awbc_beta > 0, f"AWBC_BETA={self.awbc_beta} must be positive.")
 
 
 class ValueNorm(NamedTuple):
@@ -122,24 +159,26 @@ def clipped_surrogate(log_prob, log_prob_old, advantage, clip_eps: float):
     return jnp.minimum(ratio * advantage, clipped * advantage), ratio
 
 
-def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, config):
+def ppo_actor_loss(log_prob, entropy, batch: PPOBatch, settings: PPOSettings):
     """`-mean_t sum_i (surrogate_i + ent_coef H_i)`; returns `(loss, metrics)`."""
     chex.assert_rank(log_prob, 2)
     chex.assert_equal_shape([log_prob, entropy, batch.log_prob, batch.advantage])
-    surr, ratio = clipped_surrogate(log_prob, batch.log_prob, batch.advantage, config.clip_eps)
-    loss = -jnp.mean(jnp.sum(surr + config.ent_coef * entropy, axis=-1))
+    surr, ratio = clipped_surrogate(log_prob, batch.log_prob, batch.advantage, settings.clip_eps)
+    loss = -jnp.mean(jnp.sum(surr + settings.ent_coef * entropy, axis=-1))
     log_ratio = log_prob - batch.log_prob
     metrics = {
         "ppo/actor_loss": loss,
         "ppo/entropy": jnp.mean(entropy),
         "ppo/approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
-        "ppo/clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
+        "ppo/clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > settings.clip_eps).astype(jnp.float32)),
     }
     return loss, metrics
 
 
-# policy losses by name: `loss(log_prob [B, N], entropy [B, N], batch, config) -> (loss, metrics)`.
-# "awbc" (Online-IPL, `imap_jax/awbc.py`) is advantage-weighted BC on `batch.q_minus_v`.
+# policy losses by name: `loss(log_prob [B, N], entropy [B, N], batch, settings) -> (loss, metrics)`.
+# "awbc" (Online-IPL, `imap_jax/awbc.py`) is advantage-weighted BC on `batch.q_minus_v`; it also
+# takes `beta=` (`awbc.temperature`: AWBC_BETA, else the reward model's BETA), which the
+# trainer binds (`functools.partial`), so that this stage reads no key outside PPOSettings.
 POLICY_LOSSES: Dict[str, Callable] = {"ppo": ppo_actor_loss, "awbc": awbc_actor_loss}
 # the policy losses that read `batch.q_minus_v` (the trainer computes it only for these)
 READS_Q_MINUS_V = frozenset({"awbc"})
@@ -213,11 +252,13 @@ def recurrent_log_prob_entropy(policy, actor_params, batch: PPOBatch):
     return flat(log_prob), flat(entropy)
 
 
-def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
-    """Build `update(params, opt_state, batch, key) -> (params, opt_state, metrics)`."""
-    actor_tx = make_optimizer(config.lr, config.max_grad_norm)
-    critic_tx = make_optimizer(config.lr, config.max_grad_norm)
-    num_mb, mb = config.num_minibatches, config.minibatch_size
+def make_ppo_update(policy, critic_net, settings: PPOSettings, batch_size: int, policy_loss: Callable):
+    """Build `update(params, opt_state, batch, key) -> (params, opt_state, metrics)` for batches of
+    `batch_size` (= NUM_ENVS * ROLLOUT_LEN) steps; `policy_loss(log_prob, entropy, batch, settings)`."""
+    actor_tx = make_optimizer(settings.lr, settings.max_grad_norm)
+    critic_tx = make_optimizer(settings.lr, settings.max_grad_norm)
+    mb = settings.minibatch_size
+    num_mb = batch_size // mb
     recurrent = policy.recurrent
 
     def actor_objective(actor_params, batch):
@@ -227,13 +268,13 @@ def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
         else:
             log_prob, entropy = jax.vmap(policy.log_prob_entropy, in_axes=(None, 0, 0, 0))(
                 actor_params, batch.obs, batch.avail, batch.action)
-        return policy_loss(log_prob, entropy, batch, config)
+        return policy_loss(log_prob, entropy, batch, settings)
 
     def critic_objective(critic_params, batch):
         if recurrent:
             batch = flatten_steps(batch)
         value = jax.vmap(lambda s: critic_net.apply(critic_params, s))(batch.global_state)
-        loss = config.value_coef * value_loss(value, batch.value_old, batch.target, config.value_clip)
+        loss = settings.value_coef * value_loss(value, batch.value_old, batch.target, settings.value_clip)
         return loss, {"ppo/value_loss": loss}
 
     def minibatch_step(carry, batch):
@@ -252,7 +293,7 @@ def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
             num_seqs = batch.carry0.shape[0]   # envs, or time chunks with RNN_CHUNK
             shuffled = env_minibatches(batch, jax.random.permutation(key, num_seqs), num_mb)
         else:
-            perm = jax.random.permutation(key, config.batch_size)
+            perm = jax.random.permutation(key, batch_size)
             shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((num_mb, mb) + x.shape[1:]), batch)
         (params, opt), metrics = jax.lax.scan(minibatch_step, (params, opt), shuffled)
         return (params, opt, batch), metrics
@@ -262,7 +303,7 @@ def make_ppo_update(policy, critic_net, config, policy_loss: Callable):
 
     def update(params: PPOParams, opt: PPOOptState, batch: PPOBatch, key):
         (params, opt, _), metrics = jax.lax.scan(
-            epoch, (params, opt, batch), jax.random.split(key, config.epochs))
+            epoch, (params, opt, batch), jax.random.split(key, settings.epochs))
         return params, opt, jax.tree_util.tree_map(jnp.mean, metrics)
 
     return init, update

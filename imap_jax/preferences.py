@@ -1,7 +1,8 @@
 """Preferences: pairs of recent complete episodes, their labels, the preference buffer P, and the
 preference stage that owns them inside an iteration.
 
-    stage = PreferenceStage.of(config, uses_preferences, tape_len, episode_length)
+    stage = PreferenceStage.of(PreferenceSettings.of(config), uses_preferences, rollout_len, tape_len,
+                               episode_length)
     pref = stage.init(tape, index)                      # the stage's slot of the TrainState
     pairs = stage.draw(rollout, key)                    # collect: pairs [rm_steps, rm_pairs]
     p, valid = label_pairs_in_jit(judge, index, pairs)  # an in-jit judge, vmapped (a host judge
@@ -11,19 +12,55 @@ preference stage that owns them inside an iteration.
     pref, ready, metrics = stage.count_labels(pref, valid)   # RM_WARMUP
 
 The judges themselves (the interface, the label convention `p_a_better = P(first episode
-preferred)`, rule / features / llm, the registry) are in `imap_jax/judges/`.
+preferred)`, rule / features / llm, the registry) are in `imap_jax/judges/`, TIES with them.
+
+Settings: `PreferenceSettings` (RM_STEPS, RM_PAIRS, PREF_BUFFER, PREF_NEW, PREF_LABELS, RM_WARMUP).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Dict, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 
 from imap_jax.judges.base import Judge
+from imap_jax.keys import Section, need
 from imap_jax.rollout import (
     EpisodeBatch, EpisodeIndex, EpisodeTape, RolloutState, gather_episodes, usable_episodes,
 )
+
+
+PREF_NEW = ("recent", "fresh")
+
+
+@dataclass(frozen=True)
+class PreferenceSettings(Section):
+    """The preference stage's keys: pairs per iteration, buffer P, the labelling budget, warm-up."""
+
+    rm_steps: int = 4           # reward-model steps per iteration, each on RM_PAIRS labelled pairs
+    rm_pairs: int = 8
+    pref_buffer: int = 0        # preference buffer P capacity in pairs (Algorithm 1); 0 = fresh pairs only
+    #                             (0 by default: P trained worse in a short check, docs/trainer.md)
+    pref_new: str = "recent"    # P's new pairs: recent (any two usable episodes, as without P) | fresh (one of this rollout)
+    pref_labels: int = 0        # new pairs labelled per iteration, at most (the first usable ones); 0 = all RM_STEPS*RM_PAIRS
+    rm_warmup: int = 0          # PPO reads the env's sparse reward until the reward model has been trained
+    #                             on this many labelled pairs (per seed); 0 = off, Algorithm 1 as written
+    #                             (not in the paper; docs/trainer.md, "Before the first preference")
+
+    def check(self) -> None:
+        for key in ("rm_steps", "rm_pairs"):
+            need(getattr(self, key) >= 1, f"{key.upper()}={getattr(self, key)} must be at least 1.")
+        need(self.rm_warmup >= 0, f"RM_WARMUP={self.rm_warmup} must be >= 0 (0 = off).")
+        need(self.pref_new in PREF_NEW, f"PREF_NEW={self.pref_new} is unknown; choose recent or fresh.")
+        new_pairs = self.rm_steps * self.rm_pairs
+        need(self.pref_buffer >= 0, f"PREF_BUFFER={self.pref_buffer} must be >= 0 (0 = off).")
+        need(0 <= self.pref_labels <= new_pairs,
+             f"PREF_LABELS={self.pref_labels} must be between 0 (every drawn pair) and the "
+             f"RM_STEPS*RM_PAIRS={new_pairs} pairs drawn per iteration.")
+        need(self.pref_buffer == 0 or self.pref_buffer >= new_pairs,
+             f"PREF_BUFFER={self.pref_buffer} is smaller than the RM_STEPS*RM_PAIRS={new_pairs} pairs "
+             f"labelled per iteration; set PREF_BUFFER=0 (off) or at least {new_pairs}.")
 
 
 class PairSample(NamedTuple):
@@ -182,12 +219,13 @@ class PreferenceStage:
         self.warmup = warmup if uses_preferences else 0
 
     @classmethod
-    def of(cls, config, uses_preferences: bool, tape_len: int, episode_length: int) -> "PreferenceStage":
-        """The stage of a Config (its RM_STEPS, RM_PAIRS, ROLLOUT_LEN, PREF_BUFFER, PREF_NEW,
-        PREF_LABELS, RM_WARMUP)."""
-        return cls(rm_steps=config.rm_steps, rm_pairs=config.rm_pairs, rollout_len=config.rollout_len,
-                   tape_len=tape_len, episode_length=episode_length, buffer=config.pref_buffer,
-                   new_pairs=config.pref_new, labels=config.pref_labels, warmup=config.rm_warmup,
+    def of(cls, settings: PreferenceSettings, uses_preferences: bool, rollout_len: int, tape_len: int,
+           episode_length: int) -> "PreferenceStage":
+        """The stage of a run: its `PreferenceSettings`, whether its variant uses preferences, the
+        rollout's length (ROLLOUT_LEN), the tape's, and the env's episode length."""
+        return cls(rm_steps=settings.rm_steps, rm_pairs=settings.rm_pairs, rollout_len=rollout_len,
+                   tape_len=tape_len, episode_length=episode_length, buffer=settings.pref_buffer,
+                   new_pairs=settings.pref_new, labels=settings.pref_labels, warmup=settings.rm_warmup,
                    uses_preferences=uses_preferences)
 
     def init(self, tape: EpisodeTape, index: EpisodeIndex) -> PrefState:

@@ -36,9 +36,14 @@ Rewards for PPO (on the rollout batch): global R_t as above and local
 and the mixer's constant `c_t = w(s_t) - gamma (1 - term_t) w(s_{t+1})` computed from the mixer
 bias alone (= `w (1 - gamma (1 - term_t))` for the linear mixer), so `R_t - sum_i w_i r_i - c_t`
 is zero exactly when Proposition 4.2's decomposition holds (linear mixer, right local rewards).
+
+Settings: `RewardModelSettings` (RM_*, BETA, CHI2_COEF, EV_CLIP, MIXER, PREF_GAMMA, ...), the
+reward models' keys (SL-MAPPO's BT ensemble reads RM_HIDDEN and RM_LR of them); the MDP's GAMMA
+and SHARE_PARAMS come as arguments.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Dict, NamedTuple, Optional
 
 import chex
@@ -48,9 +53,43 @@ import optax
 
 from envs.core import ACTION_BOUND
 from imap_jax import networks
+from imap_jax.keys import Section, need
 from imap_jax.rollout import EpisodeBatch, Transition
 
 MIN_DENOM = 1.0
+MIXERS = ("linear", "hyper")
+V_DATA = ("pairs", "rollout")
+
+
+@dataclass(frozen=True)
+class RewardModelSettings(Section):
+    """The IPL reward model's keys (Appendix C where the paper gives them)."""
+
+    rm_lr: float = 3e-4
+    rm_hidden: int = 128  # not in the paper; 256 costs ~3x the update time on CPU (docs/trainer.md)
+    rm_tau: float = 0.005       # Polyak rate of the reward model's target q/v (XQL); 1 = Algorithm 1 literal
+    rm_input_norm: bool = True  # LayerNorm on q_i / v_i inputs (not in the paper)
+    rm_out_scale: float = 0.01  # q_i / v_i output-layer init scale: implicit rewards start near 0
+    rm_v_data: str = "rollout"  # V-step data: "rollout" (collected transitions D, the paper) | "pairs"
+    beta: float = 2.0
+    chi2_coef: float = 0.5
+    local_chi2_coef: float = 0.0
+    ev_clip: float = 7.0
+    mixer: str = "linear"
+    mixer_eps: float = 0.01
+    pref_gamma: Optional[float] = None  # discount of the BT logit's sum; None = GAMMA (the paper), 1 = plain sum
+
+    def check(self) -> None:
+        need(self.rm_hidden >= 1, f"RM_HIDDEN={self.rm_hidden} must be at least 1.")
+        for key in ("rm_lr", "rm_out_scale", "beta", "mixer_eps", "ev_clip"):
+            need(getattr(self, key) > 0, f"{key.upper()}={getattr(self, key)} must be positive.")
+        for key in ("chi2_coef", "local_chi2_coef"):
+            need(getattr(self, key) >= 0, f"{key.upper()}={getattr(self, key)} must be >= 0.")
+        need(self.rm_v_data in V_DATA, f"RM_V_DATA={self.rm_v_data} is unknown; choose pairs or rollout.")
+        need(0.0 < self.rm_tau <= 1.0, f"RM_TAU={self.rm_tau} must be in (0, 1] (1 = no target networks).")
+        need(self.mixer in MIXERS, f"MIXER={self.mixer} is unknown; choose linear or hyper.")
+        need(self.pref_gamma is None or 0.0 < self.pref_gamma <= 1.0,
+             f"PREF_GAMMA={self.pref_gamma} must be in (0, 1] (1 = undiscounted BT logit).")
 
 
 class RewardOut(NamedTuple):
@@ -114,27 +153,27 @@ class IPLRewardModel:
     uses_preferences = True
     has_local = True
 
-    def __init__(self, env, config):
+    def __init__(self, env, settings: RewardModelSettings, gamma: float, share_params: bool):
         self.env = env
-        self.uses_transitions = config.rm_v_data == "rollout"   # the V-step on collected transitions D
-        self.gamma = config.gamma
-        self.pref_gamma = config.gamma if config.pref_gamma is None else config.pref_gamma
-        self.beta = config.beta
-        self.chi2_coef = config.chi2_coef
-        self.local_chi2_coef = config.local_chi2_coef
-        self.ev_clip = config.ev_clip
-        self.tau = config.rm_tau
+        self.uses_transitions = settings.rm_v_data == "rollout"   # the V-step on collected transitions D
+        self.gamma = gamma
+        self.pref_gamma = gamma if settings.pref_gamma is None else settings.pref_gamma
+        self.beta = settings.beta
+        self.chi2_coef = settings.chi2_coef
+        self.local_chi2_coef = settings.local_chi2_coef
+        self.ev_clip = settings.ev_clip
+        self.tau = settings.rm_tau
         self.num_agents = env.num_agents
-        hidden = (config.rm_hidden, config.rm_hidden)
-        self.q_net = networks.LocalQ(hidden, env.num_actions, env.discrete, config.share_params,
-                                     config.rm_out_scale, config.rm_input_norm)
-        self.v_net = networks.LocalV(hidden, config.share_params, config.rm_out_scale, config.rm_input_norm)
-        if config.mixer == "linear":
-            self.mixer_net = networks.LinearMixer(env.num_agents, config.mixer_eps)
+        hidden = (settings.rm_hidden, settings.rm_hidden)
+        self.q_net = networks.LocalQ(hidden, env.num_actions, env.discrete, share_params,
+                                     settings.rm_out_scale, settings.rm_input_norm)
+        self.v_net = networks.LocalV(hidden, share_params, settings.rm_out_scale, settings.rm_input_norm)
+        if settings.mixer == "linear":
+            self.mixer_net = networks.LinearMixer(env.num_agents, settings.mixer_eps)
         else:
-            self.mixer_net = networks.HyperMixer(env.num_agents, eps=config.mixer_eps)
-        self.q_tx = optax.adam(config.rm_lr)
-        self.v_tx = optax.adam(config.rm_lr)
+            self.mixer_net = networks.HyperMixer(env.num_agents, eps=settings.mixer_eps)
+        self.q_tx = optax.adam(settings.rm_lr)
+        self.v_tx = optax.adam(settings.rm_lr)
 
     # -- network application, any leading axes ------------------------------------------------
     def _action_in(self, action):

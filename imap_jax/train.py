@@ -18,6 +18,7 @@ carried `TrainState`, and `jax.jit(jax.vmap(train))(keys)` trains many seeds at 
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Dict, NamedTuple
 
 import jax
@@ -25,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from imap_jax import advantages, algorithms, awbc, networks, ppo, preferences
+from imap_jax import advantages, algorithms, awbc, networks, ppo, preferences, reward_model
 from imap_jax.config import Config, ConfigError
 from imap_jax.judges import registry
+from imap_jax.judges.settings import JudgeSettings
 from imap_jax.rollout import (
     RolloutState, Transition, init_rollout_state, make_rollout, warm_up,
 )
@@ -108,10 +110,13 @@ class Trainer:
 
     def __init__(self, config: Config):
         self.config = config
-        self.variant = algorithms.VARIANTS[config.algo]
+        self.variant = algorithms.get_variant(config.algo)
         self.env = envs.make(config.env, reward=self.variant.env_reward, **config.env_kwargs)
         env = self.env
-        self.source: algorithms.RewardSource = algorithms.make_reward_source(self.variant, env, config)
+        # each stage gets its own section of the config (and, as arguments, the few run keys it needs)
+        self.ppo_settings = ppo.PPOSettings.of(config)
+        self.source: algorithms.RewardSource = algorithms.make_reward_source(
+            self.variant, env, reward_model.RewardModelSettings.of(config), config.gamma, config.share_params)
         if self.variant.advantage == "local" and not self.source.has_local:
             raise ConfigError(
                 f"ALGO={config.algo} asks for local advantages but its reward source "
@@ -123,22 +128,27 @@ class Trainer:
                 f"RM_WARMUP={config.rm_warmup} holds PPO's advantages on the sparse reward until a reward "
                 f"model has labels; ALGO={config.algo} has no preference-trained reward or no PPO loss; "
                 f"set RM_WARMUP=0.")
-        self.judge = registry.get_judge(config.judge, env, config) if self.source.uses_preferences else None
+        judge_settings = JudgeSettings.of(config)
+        self.judge = (registry.get_judge(config.judge, env, judge_settings)
+                      if self.source.uses_preferences else None)
         self.host_judge = bool(self.judge is not None and (self.judge.host or config.split_update))
         self.tape_len = config.tape_len or TAPE_EPISODES * env.episode_length
         if self.tape_len < env.episode_length + 1:
             raise ConfigError(f"TAPE_LEN={self.tape_len} cannot hold one episode of "
                               f"{env.episode_length} steps; set TAPE_LEN >= {2 * env.episode_length}.")
         self.buffer_episodes = config.buffer_episodes or 2 * config.num_envs
-        self.prefs = preferences.PreferenceStage.of(config, self.source.uses_preferences, self.tape_len,
-                                                    env.episode_length)
-        hidden = (config.hidden, config.hidden)
-        gru_hidden = config.gru_hidden if config.actor == "gru" else None
-        self.policy = networks.Policy(env, hidden, config.share_params, config.log_std_init, gru_hidden)
-        self.critic = networks.Critic(hidden)
-        self.rollout = make_rollout(env, self.policy, config.rollout_len, store_carry=config.rnn_chunk > 0)
+        self.prefs = preferences.PreferenceStage.of(preferences.PreferenceSettings.of(config),
+                                                    self.source.uses_preferences, config.rollout_len,
+                                                    self.tape_len, env.episode_length)
+        net = networks.NetworkSettings.of(config)
+        self.policy = networks.make_policy(env, net, config.share_params)
+        self.critic = networks.Critic((net.hidden, net.hidden))
+        self.rollout = make_rollout(env, self.policy, config.rollout_len, store_carry=net.rnn_chunk > 0)
+        policy_loss = ppo.POLICY_LOSSES[self.variant.policy_loss]
+        if self.variant.policy_loss in ppo.READS_Q_MINUS_V:   # Online-IPL's AWBC: its temperature
+            policy_loss = functools.partial(policy_loss, beta=awbc.temperature(config.awbc_beta, config.beta))
         self.ppo_init, self.ppo_update = ppo.make_ppo_update(
-            self.policy, self.critic, config, ppo.POLICY_LOSSES[self.variant.policy_loss])
+            self.policy, self.critic, self.ppo_settings, config.batch_size, policy_loss)
 
     # -- init ----------------------------------------------------------------------------------
     def init(self, key) -> TrainState:
@@ -268,10 +278,11 @@ class Trainer:
             adv = self.warmup_advantages(adv, traj, ready)
         raw_value, returns = adv.raw_value, adv.returns
         raw_agents = self.agent_advantages(adv)
-        adv_agents = ppo.apply_advantage_norm(raw_agents, cfg.adv_norm)
-        vn = ppo.value_norm_update(state.value_norm, returns) if cfg.value_norm else state.value_norm
+        adv_agents = ppo.apply_advantage_norm(raw_agents, self.ppo_settings.adv_norm)
+        value_norm = self.ppo_settings.value_norm
+        vn = ppo.value_norm_update(state.value_norm, returns) if value_norm else state.value_norm
         target = ppo.normalize(vn, returns)
-        if not cfg.value_norm:
+        if not value_norm:
             raw_value = adv.value
 
         batch = ppo.PPOBatch(
@@ -297,7 +308,7 @@ class Trainer:
             metrics["rm/w_mean"] = jnp.mean(rewards.weights)
             metrics["rm/w_min"] = jnp.min(rewards.weights)
             metrics.update(adv.checks)
-        new_state = TrainState(params, opt, vn if cfg.value_norm else state.value_norm, rm_state,
+        new_state = TrainState(params, opt, vn if value_norm else state.value_norm, rm_state,
                                state.rollout, key, state.iteration + 1, pref)
         return new_state, metrics
 
@@ -306,7 +317,7 @@ class Trainer:
         batch's std with AWBC_NORM; zeros otherwise, so that XLA drops the V_tot pass over the
         rollout that nothing else needs."""
         if self.variant.policy_loss in ppo.READS_Q_MINUS_V:
-            if self.config.awbc_norm:
+            if self.ppo_settings.awbc_norm:
                 return awbc.normalize_q_minus_v(rewards.q_minus_v)
             return rewards.q_minus_v
         return jnp.zeros_like(rewards.global_reward)

@@ -38,7 +38,7 @@ class Judge(NamedTuple):
     host: bool = False
 
 
-JudgeFactory = Callable[[object, object], Judge]   # (env, config) -> Judge
+JudgeFactory = Callable[[object, object], Judge]   # (env, settings: JudgeSettings) -> Judge
 
 
 def check_ties(ties: str) -> None:
@@ -69,10 +69,10 @@ def rule_labels(returns_a, returns_b, ties: str) -> Tuple[np.ndarray, np.ndarray
     return _rule(np, ra, rb, ties)
 
 
-def rule_judge(env, config) -> Judge:
-    """`JUDGE=rule` (any env): sparse returns compared in the jit, ties as `config.ties`."""
+def rule_judge(env, settings) -> Judge:
+    """`JUDGE=rule` (any env): sparse returns compared in the jit, ties as `settings.ties` (TIES)."""
     del env
-    ties = config.ties
+    ties = settings.ties
 
     def judge(features_a, features_b, return_a, return_b):
         del features_a, features_b

@@ -138,9 +138,9 @@ def feature_judge_for_env(env, **kwargs) -> PairJudge:
     return make_feature_judge(env.num_allies, env.num_enemies, **kwargs)
 
 
-def judge_factory(env, config) -> Judge:
-    """The registry's factory for `JUDGE=features` (a combat env; in-jit judge)."""
-    del config
+def judge_factory(env, settings) -> Judge:
+    """The registry's factory for `JUDGE=features` (a combat env; in-jit judge; no settings read)."""
+    del settings
     if not hasattr(env, "num_allies"):
         raise ValueError(f"JUDGE=features needs a combat env (ENV=protoss_5_vs_5, ...); "
                          f"{getattr(env, 'name', env)} has no unit features")

@@ -29,9 +29,9 @@ trajectory summaries, so a pair seen again costs nothing. Requests run concurren
 thread pool, each with a timeout and retries with exponential backoff; after a refused
 connection the server is considered down for `down_cooldown_s` and requests fail fast.
 
-`JUDGE=llm` builds it with `judge_factory` from the Config keys `LLM_URL`, `LLM_MODEL`,
-`LLM_CACHE`, `LLM_CONCURRENCY`, `LLM_TIMEOUT_S` (`SETTINGS`: a key not given takes the
-environment variable of the same name, else the default below, once, in the Config).
+`JUDGE=llm` builds it with `judge_factory` from the keys `LLM_URL`, `LLM_MODEL`, `LLM_CACHE`,
+`LLM_CONCURRENCY`, `LLM_TIMEOUT_S`, `LLM_FORM` (`judges.settings.JudgeSettings`: a key not given
+takes the environment variable of the same name, else its default, once, in the Config).
 """
 from __future__ import annotations
 
@@ -56,22 +56,11 @@ from imap_jax.judges.llm_forms import (
 from imap_jax.judges.llm_prompt import (
     PREFILL, PROMPT_VERSION, ScenarioInfo, parse_logprobs, parse_text, summarize,
 )
+# the LLM_* keys' defaults and environment variables (JudgeSettings), named here too
+from imap_jax.judges.settings import (  # noqa: F401
+    CACHE_FILE, DEFAULT_MODEL, DEFAULT_URL, LLM_CACHE_OFF, SETTINGS, JudgeSettings,
+)
 
-DEFAULT_URL = "http://127.0.0.1:8080"
-DEFAULT_MODEL = "Qwen/Qwen3-4B"
-CACHE_FILE = "llm_judge_cache.jsonl"   # LLM_CACHE's default, under OUT_DIR
-LLM_CACHE_OFF = "off"                  # LLM_CACHE=off: answers kept in memory only
-
-# Config key -> (environment variable, default); a key left at None takes the variable, else the
-# default (`llm_cache`: None here means <OUT_DIR>/CACHE_FILE); see imap_jax/config.py
-SETTINGS: Dict[str, Tuple[str, object]] = {
-    "llm_url": ("LLM_URL", DEFAULT_URL),
-    "llm_model": ("LLM_MODEL", DEFAULT_MODEL),
-    "llm_cache": ("LLM_CACHE", None),
-    "llm_concurrency": ("LLM_CONCURRENCY", 8),
-    "llm_timeout_s": ("LLM_TIMEOUT_S", 30.0),
-    "llm_form": ("LLM_FORM", None),   # None: llm_forms.default_form(llm_model), filled by the Config
-}
 
 
 def _rule_half(returns_a, returns_b):
@@ -469,11 +458,11 @@ def judge_metrics(stats: Dict[str, float], prefix: str = "judge/") -> Dict[str, 
     return out
 
 
-def judge_factory(env, config, form: Optional[str] = None, on_tie: str = "rule") -> Judge:
-    """The registry's factory for `JUDGE=llm`: an `LLMJudge` for a combat env from the Config's
+def judge_factory(env, settings: JudgeSettings, form: Optional[str] = None, on_tie: str = "rule") -> Judge:
+    """The registry's factory for `JUDGE=llm`: an `LLMJudge` for a combat env from the settings'
     `llm_url`, `llm_model`, `llm_cache` (`off`: memory only), `llm_concurrency`, `llm_timeout_s`
     (filled when the Config was built, see `SETTINGS`); its fallback is the rule judge with `TIES`.
-    The prompt form is the Config's `llm_form` (`LLM_FORM`; left out, it follows the model,
+    The prompt form is the settings' `llm_form` (`LLM_FORM`; left out, it follows the model,
     `llm_forms.default_form`); `form` overrides it and `on_tie` is for tools such as
     experiments.judge_agreement (the registry passes neither)."""
     missing = [a for a in ("race", "num_allies", "num_enemies", "unit_type_names")
@@ -481,10 +470,10 @@ def judge_factory(env, config, form: Optional[str] = None, on_tie: str = "rule")
     if missing:
         raise ValueError(f"JUDGE=llm needs a combat env (ENV=protoss_5_vs_5, ...); "
                          f"{getattr(env, 'name', env)} has no {', '.join(missing)}")
-    ties = config.ties
+    ties = settings.ties
     judge = LLMJudge.from_env(
-        env, url=config.llm_url, model=config.llm_model,
-        cache_path=None if config.llm_cache == LLM_CACHE_OFF else config.llm_cache,
-        concurrency=config.llm_concurrency, timeout_s=config.llm_timeout_s, on_tie=on_tie,
-        fallback=lambda ra, rb: rule_labels(ra, rb, ties), form=form or config.llm_form)
+        env, url=settings.llm_url, model=settings.llm_model,
+        cache_path=None if settings.llm_cache == LLM_CACHE_OFF else settings.llm_cache,
+        concurrency=settings.llm_concurrency, timeout_s=settings.llm_timeout_s, on_tie=on_tie,
+        fallback=lambda ra, rb: rule_labels(ra, rb, ties), form=form or settings.llm_form)
     return Judge(judge, host=True)

@@ -1,8 +1,10 @@
-"""Every judge by name: the one table `JUDGE=` reads (Config checks the name, the trainer builds it).
+"""Every judge by name: the one table `JUDGE=` reads (the Config looks the name up, the trainer
+builds the judge).
 
-    judge = get_judge(config.judge, env, config)      # -> base.Judge(fn, host)
+    judge = get_judge(settings.judge, env, settings)  # settings: JudgeSettings -> base.Judge(fn, host)
 
-A factory is `factory(env, config) -> Judge`. Adding a judge means writing its module in
+A factory is `factory(env, settings) -> Judge` (`settings`: `judges.settings.JudgeSettings`, TIES
+and the LLM_* keys). Adding a judge means writing its module in
 `imap_jax/judges/` and one line in `JUDGES` below; nothing registers itself. (A test may add a
 stand-in judge to `JUDGES` for its duration, e.g. with `pytest.MonkeyPatch.setitem`.)
 """
@@ -12,6 +14,7 @@ from typing import Dict, List
 
 from imap_jax.judges import features, llm
 from imap_jax.judges.base import Judge, JudgeFactory, rule_judge
+from imap_jax.keys import ConfigError
 
 JUDGES: Dict[str, JudgeFactory] = {
     "rule": rule_judge,                  # the paper's IMAP-Rule (any env, in the jit)
@@ -24,8 +27,13 @@ def judge_names() -> List[str]:
     return sorted(JUDGES)
 
 
-def get_judge(name: str, env, config) -> Judge:
-    """Build the judge `name` for `env` and `config`; KeyError names the known judges."""
+def get_factory(name: str) -> JudgeFactory:
+    """The factory of `JUDGE=name`; ConfigError names the known judges (the one check of the name)."""
     if name not in JUDGES:
-        raise KeyError(f"judge {name!r} is unknown; known: {', '.join(judge_names())}")
-    return JUDGES[name](env, config)
+        raise ConfigError(f"JUDGE={name} is unknown; choose one of {', '.join(judge_names())}.")
+    return JUDGES[name]
+
+
+def get_judge(name: str, env, settings) -> Judge:
+    """Build the judge `name` for `env` from `settings` (a JudgeSettings)."""
+    return get_factory(name)(env, settings)

@@ -7,7 +7,7 @@ import pytest
 import envs
 from imap_jax import advantages, networks, ppo
 from imap_jax.config import parse_overrides
-from imap_jax.reward_model import IPLRewardModel
+from imap_jax.reward_model import IPLRewardModel, RewardModelSettings
 from imap_jax.rollout import Transition
 
 GAMMA, LAM = 0.9, 0.8
@@ -66,7 +66,7 @@ def random_rewards():
     env = envs.make("toy_continuous", num_agents=3)
     cfg = parse_overrides(["ENV=toy_continuous", f"GAMMA={GAMMA}", "RM_HIDDEN=8", "NUM_ENVS=3",
                            "ROLLOUT_LEN=9", "MINIBATCH_SIZE=27"])
-    model = IPLRewardModel(env, cfg)
+    model = IPLRewardModel(env, RewardModelSettings.of(cfg), cfg.gamma, cfg.share_params)
     state = model.init(jax.random.PRNGKey(1))
     mixer = {"params": {"u": jnp.array([0.3, -1.0, 1.5]), "bias": jnp.array(0.7)}}
     state = state._replace(params=state.params._replace(mixer=mixer))

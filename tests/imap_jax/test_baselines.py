@@ -142,18 +142,18 @@ def test_bt_model_ranks_held_out_synthetic_pairs(bt_model):
 
 def test_awbc_loss_by_hand_with_clipping():
     beta = 2.0
-    config = SimpleNamespace(beta=beta, awbc_beta=None, ent_coef=0.1)
+    config = SimpleNamespace(ent_coef=0.1)   # PPOSettings' ENT_COEF; the temperature is an argument
     log_prob = jnp.array([[-1.0, -2.0], [-0.5, -0.5], [-3.0, -1.0]])      # [B=3, N=2]
     entropy = jnp.array([[1.0, 1.0], [2.0, 0.0], [0.5, 0.5]])
     q_minus_v = jnp.array([0.0, beta * math.log(2.0), 20.0 * beta])        # weights 1, 2, 100 (clipped)
     batch = SimpleNamespace(q_minus_v=q_minus_v)
-    loss, metrics = awbc.awbc_actor_loss(log_prob, entropy, batch, config)
+    loss, metrics = awbc.awbc_actor_loss(log_prob, entropy, batch, config, beta)
     w = np.array([1.0, 2.0, awbc.MAX_WEIGHT])
     expected = -np.mean(np.sum(w[:, None] * np.asarray(log_prob) + 0.1 * np.asarray(entropy), axis=1))
     np.testing.assert_allclose(loss, expected, rtol=1e-5)
     np.testing.assert_allclose(metrics["awbc/clip_frac"], 1 / 3, rtol=1e-6)
     grad_lp, grad_qv = jax.grad(
-        lambda lp, qv: awbc.awbc_actor_loss(lp, entropy, SimpleNamespace(q_minus_v=qv), config)[0],
+        lambda lp, qv: awbc.awbc_actor_loss(lp, entropy, SimpleNamespace(q_minus_v=qv), config, beta)[0],
         argnums=(0, 1))(log_prob, q_minus_v)
     np.testing.assert_allclose(grad_lp, -np.repeat(w[:, None], 2, axis=1) / 3, rtol=1e-5)
     np.testing.assert_allclose(grad_qv, 0.0)            # the weight carries no gradient
@@ -167,10 +167,11 @@ def test_awbc_own_temperature_and_batch_normalisation():
     log_prob = jnp.array([[-1.0], [-2.0], [-0.5]])
     entropy = jnp.zeros((3, 1))
     q_minus_v = jnp.array([0.01, -0.02, 0.03])
-    own = SimpleNamespace(beta=2.0, awbc_beta=0.01, ent_coef=0.0)
-    _, metrics = awbc.awbc_actor_loss(log_prob, entropy, SimpleNamespace(q_minus_v=q_minus_v), own)
+    own = SimpleNamespace(ent_coef=0.0)
+    _, metrics = awbc.awbc_actor_loss(log_prob, entropy, SimpleNamespace(q_minus_v=q_minus_v), own,
+                                      awbc.temperature(0.01, 2.0))
     np.testing.assert_allclose(metrics["awbc/weight_mean"], np.mean(np.exp(np.array([1.0, -2.0, 3.0]))), rtol=1e-5)
-    assert awbc.temperature(SimpleNamespace(beta=2.0, awbc_beta=None)) == 2.0
+    assert awbc.temperature(None, 2.0) == 2.0 and awbc.temperature(0.01, 2.0) == 0.01
     normed = awbc.normalize_q_minus_v(q_minus_v)
     np.testing.assert_allclose(np.std(normed), 1.0, rtol=1e-5)
     np.testing.assert_allclose(awbc.normalize_q_minus_v(1000.0 * q_minus_v), normed, rtol=1e-5)

@@ -173,3 +173,53 @@ def test_the_cli_parses_the_config_once(monkeypatch, capsys):
     assert len(calls) == 1 and runs[0].lr == 1e-3
     assert cli.main(["train", "LR=abc"]) == 2 and len(runs) == 1
     assert "config error: LR=abc is not a number" in capsys.readouterr().err
+
+
+# -- sections: each stage's keys beside its code (issue 29, item 2) ------------------------------
+
+def test_every_key_is_in_one_section_or_the_runs_own():
+    """Config = the sections' fields (inherited) + the run's own; no key in two places (dataclass
+    inheritance would silently merge a repeated name)."""
+    from imap_jax.config import SECTIONS
+
+    owner = {}
+    for section in SECTIONS:
+        for f in dataclasses.fields(section):
+            assert f.name not in owner, f"{f.name} is in {owner.get(f.name)} and {section.__name__}"
+            owner[f.name] = section.__name__
+    own = set(Config.__dataclass_fields__) - set(owner)
+    assert own >= {"env", "algo", "num_envs", "rollout_len", "gamma", "share_params", "out_dir"}
+    assert not own & {"lr", "hidden", "rm_lr", "rm_steps", "ties", "llm_url"}
+    assert set(vars(Config)["__annotations__"]) == own   # the run's own are declared in Config itself
+
+
+def test_a_section_holds_its_keys_alone_and_checks_them():
+    from imap_jax.networks import NetworkSettings
+    from imap_jax.ppo import PPOSettings
+    from imap_jax.preferences import PreferenceSettings
+
+    cfg = parse_overrides(["ENV=protoss_5_vs_5", "LR=1e-3", "RM_TAU=0.5", "TIES=half"])
+    ppo_settings = PPOSettings.of(cfg)
+    assert type(ppo_settings) is PPOSettings and (ppo_settings.lr, ppo_settings.minibatch_size) == (1e-3, 256)
+    assert not hasattr(ppo_settings, "rm_tau") and not hasattr(ppo_settings, "num_envs")
+    assert NetworkSettings.of(cfg).hidden == 128   # the family default, filled by the Config
+    ppo_settings.check()
+    with pytest.raises(ConfigError, match="CLIP_EPS=-1 must be positive"):
+        dataclasses.replace(ppo_settings, clip_eps=-1).check()
+    with pytest.raises(ConfigError, match="PREF_LABELS=40 must be between 0"):
+        dataclasses.replace(PreferenceSettings.of(cfg), pref_labels=40).check()
+
+
+def test_the_trainer_hands_each_stage_its_section():
+    from imap_jax.networks import NetworkSettings  # noqa: F401
+    from imap_jax.ppo import PPOSettings
+    from imap_jax.reward_model import RewardModelSettings
+    from imap_jax.train import Trainer
+
+    cfg = parse_overrides(["ENV=toy_continuous", "ALGO=online_ipl", "AWBC_BETA=0.3", "PREF_GAMMA=1",
+                           "GAMMA=0.9", "RM_TAU=0.5"])
+    trainer = Trainer(cfg)
+    assert type(trainer.ppo_settings) is PPOSettings and trainer.ppo_settings.awbc_beta == 0.3
+    source = trainer.source
+    assert (source.gamma, source.pref_gamma, source.tau) == (0.9, 1.0, 0.5)
+    assert RewardModelSettings.of(cfg).pref_gamma == 1.0

@@ -50,3 +50,19 @@ def test_every_variant_has_a_row():
         variant = VARIANTS[re.search(r"`(\w+)`", row[0]).group(1)]
         assert f"`{variant.reward_source}`" in row[1], (variant.name, row[1])
         assert f"`{variant.policy_loss}`" in row[3], (variant.name, row[3])
+
+
+def test_the_sections_table_lists_every_sections_keys():
+    """docs/trainer.md's "Settings: one section per stage" table: one row per section with its
+    module and exactly its keys, and the run's own keys in the Config row."""
+    from imap_jax.config import SECTIONS
+
+    rows = {row[0]: row for row in _table("| section | module | keys |")}
+    for section in SECTIONS:
+        row = rows.pop(section.__name__)
+        assert row[1] == section.__module__.replace(".", "/") + ".py", row
+        assert [k.strip() for k in row[2].split(",")] == [f.name.upper() for f in dataclasses.fields(section)], row
+    own = [f.name.upper() for f in dataclasses.fields(Config) if f.init and f.name in vars(Config)["__annotations__"]]
+    listed = [k.strip() for k in rows.pop("Config (the run's own)")[2].split(",")]
+    assert listed == [k if k != "ENV_OPTIONS" else "ENV_*" for k in own]
+    assert not rows, f"rows for no section: {sorted(rows)}"

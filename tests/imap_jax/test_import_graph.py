@@ -16,6 +16,9 @@ IMPORTLIB_USERS = set()
 # the package or of envs, so any module may import it
 BOTTOM = "imap_jax.keys"
 NOT_IMPORTED = {"imap_jax.__main__"}   # runs the command line when imported
+# the compiled stages: each gets its own settings section (keys.Section), never the whole Config
+STAGES = ("imap_jax.ppo", "imap_jax.awbc", "imap_jax.networks", "imap_jax.rollout", "imap_jax.preferences",
+          "imap_jax.reward_model", "imap_jax.bt_reward_model", "imap_jax.advantages", "imap_jax.algorithms")
 
 
 def _modules():
@@ -63,13 +66,28 @@ def test_the_import_graph_is_acyclic_and_static():
     except CycleError as err:
         cycle = " -> ".join(reversed(err.args[1]))
         raise AssertionError(f"import cycle (each imports the next): {cycle}") from None
-    # the judges' wing depends on nothing of the trainer
+    # the judges' wing depends on nothing of the trainer (the bottom module aside)
     wing = {m for m in modules if m.startswith("imap_jax.judges")}
     for name in wing:
-        assert graph[name] <= wing, f"{name} imports {sorted(graph[name] - wing)}"
+        assert graph[name] <= wing | {BOTTOM}, f"{name} imports {sorted(graph[name] - wing - {BOTTOM})}"
     assert order.index("imap_jax.judges.registry") < order.index("imap_jax.config")
     assert graph[BOTTOM] == set(), f"{BOTTOM} imports {sorted(graph[BOTTOM])}"
     assert BOTTOM in graph["imap_jax.config"]   # config re-exports ConfigError and the parser
+
+
+def test_the_stages_take_their_section_not_the_config():
+    """No stage (nor a judge) imports the Config or has a parameter named `config`: each reads
+    the section the trainer hands it, so a key outside it cannot be read (issue 29, item 2)."""
+    modules = _modules()
+    readers = STAGES + tuple(m for m in modules if m.startswith("imap_jax.judges"))
+    for name in readers:
+        path = modules[name]
+        found, _ = _imports(name, path, modules)
+        assert "imap_jax.config" not in found, f"{name} imports imap_jax.config"
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.Lambda)):
+                names = {a.arg for a in node.args.args + node.args.kwonlyargs}
+                assert "config" not in names, f"{name}:{node.lineno} takes `config`; give it its section"
 
 
 def _top_level_imports(path):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from imap_jax.judges import base, registry
+from imap_jax.keys import ConfigError
 
 
 def test_rule_judge_labels_and_ties():
@@ -53,5 +54,5 @@ def test_registry_is_the_one_table_of_judges():
     assert not judge.host
     p, valid = judge.fn(jnp.zeros(2), jnp.zeros(2), jnp.array(1.0), jnp.array(1.0))
     assert float(p) == 0.5 and bool(valid)
-    with pytest.raises(KeyError, match="known: features, llm, rule"):
+    with pytest.raises(ConfigError, match="JUDGE=nope is unknown; choose one of features, llm, rule"):
         registry.get_judge("nope", None, Cfg())

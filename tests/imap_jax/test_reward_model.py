@@ -10,8 +10,15 @@ import optax
 
 import envs
 from imap_jax.config import parse_overrides
-from imap_jax.reward_model import IPLRewardModel, bt_loss, chi2_penalty, discounted_sum, extreme_v_loss
+from imap_jax.reward_model import (
+    IPLRewardModel, RewardModelSettings, bt_loss, chi2_penalty, discounted_sum, extreme_v_loss,
+)
 from imap_jax.rollout import EpisodeBatch
+
+
+def ipl_model(env, cfg) -> IPLRewardModel:
+    """The reward model a Trainer builds from `cfg`: its section, GAMMA and SHARE_PARAMS."""
+    return IPLRewardModel(env, RewardModelSettings.of(cfg), cfg.gamma, cfg.share_params)
 
 
 def _log_sigmoid(x):
@@ -172,8 +179,8 @@ def test_local_chi2_adds_coef_times_mean_squared_local_reward():
     loss over the valid pairs' steps, with `r_i = q_i - gamma (1 - term) v_i(o')` built by hand."""
     env = envs.make("toy_continuous")
     big = TOY_BASE + ["RM_OUT_SCALE=1"]   # O(1) local rewards, so the difference of losses is well conditioned
-    plain = IPLRewardModel(env, parse_overrides(big))
-    local = IPLRewardModel(env, parse_overrides(big + ["LOCAL_CHI2_COEF=0.3"]))
+    plain = ipl_model(env, parse_overrides(big))
+    local = ipl_model(env, parse_overrides(big + ["LOCAL_CHI2_COEF=0.3"]))
     state = plain.init(jax.random.PRNGKey(0))
     n = env.num_agents
     keys = jax.random.split(jax.random.PRNGKey(1), 6)
@@ -199,8 +206,8 @@ def test_target_networks_polyak_and_the_v_they_feed():
     the targets equal to the online networks (Algorithm 1 as written)."""
     env = envs.make("toy_continuous")
     tau = 0.1
-    model = IPLRewardModel(env, parse_overrides(TOY_BASE + [f"RM_TAU={tau}"]))
-    plain = IPLRewardModel(env, parse_overrides(TOY_BASE + ["RM_TAU=1"]))
+    model = ipl_model(env, parse_overrides(TOY_BASE + [f"RM_TAU={tau}"]))
+    plain = ipl_model(env, parse_overrides(TOY_BASE + ["RM_TAU=1"]))
     state = model.init(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
@@ -242,7 +249,7 @@ def test_v_step_on_collected_transitions():
     from imap_jax.config import ConfigError
 
     env = envs.make("toy_continuous")
-    model = IPLRewardModel(env, parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_TAU=1"]))
+    model = ipl_model(env, parse_overrides(TOY_BASE + ["RM_V_DATA=rollout", "RM_TAU=1"]))
     state = model.init(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(3), 5)
     ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
@@ -275,8 +282,8 @@ def test_pref_gamma_sets_the_discount_of_the_bt_logit():
 
     env = envs.make("toy_continuous")
     big = TOY_BASE + ["RM_OUT_SCALE=1", "GAMMA=0.8"]   # O(1) rewards and a strong discount
-    paper = IPLRewardModel(env, parse_overrides(big))
-    plain = IPLRewardModel(env, parse_overrides(big + ["PREF_GAMMA=1"]))
+    paper = ipl_model(env, parse_overrides(big))
+    plain = ipl_model(env, parse_overrides(big + ["PREF_GAMMA=1"]))
     state = paper.init(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     ep_a, ep_b = _toy_episodes(env, keys[0]), _toy_episodes(env, keys[1])
@@ -344,7 +351,7 @@ def test_theorem_3_2_with_the_ipl_reward_model():
     env = SimpleNamespace(num_agents=MDP_N, obs_size=MDP_S + MDP_N, num_actions=MDP_A, discrete=True,
                           action_size=1, state_size=MDP_S)
     cfg = parse_overrides(TOY_BASE + [f"GAMMA={GAMMA}", "RM_HIDDEN=32", "RM_LR=3e-3", "RM_V_DATA=pairs"])
-    model = IPLRewardModel(env, cfg)
+    model = ipl_model(env, cfg)
     train, train_ret = _two_agent_mdp(0, 256)
     test, test_ret = _two_agent_mdp(0, 512)
     test = jax.tree_util.tree_map(lambda x: x[256:], test)      # same MDP, unseen episodes
