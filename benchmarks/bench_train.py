@@ -33,8 +33,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from imap_jax.config import parse_overrides  # noqa: E402
-from imap_jax.train import Trainer  # noqa: E402
+from imap_jax import Trainer, parse_overrides  # noqa: E402
 from timing import mean_time  # noqa: E402
 
 BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast", "time_seeds": 1}

@@ -18,8 +18,7 @@ import jax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from imap_jax.config import parse_overrides  # noqa: E402
-from imap_jax.train import Trainer  # noqa: E402
+from imap_jax import Trainer, parse_overrides  # noqa: E402
 from timing import mean_time  # noqa: E402
 
 

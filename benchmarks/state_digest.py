@@ -5,6 +5,7 @@ files compared array by array (bitwise).
     python benchmarks/state_digest.py OUT=before.npz      # on the commit before the change
     python benchmarks/state_digest.py OUT=after.npz       # on the change
     python benchmarks/state_digest.py COMPARE=before.npz,after.npz
+    python benchmarks/state_digest.py OUT=x.npz ONLY=gru,toy_discrete/online_ipl   # some cases (a recheck)
 
 Each case trains 2 seeds for 4 iterations (vmapped, one compiled chunk; `host` cases through
 `host.Runner` with a host-side judge: collect -> labels on the host -> learn). The TrainState's
@@ -42,8 +43,7 @@ CASES = [(f"{env}/{algo}", [f"ENV={env}", f"ALGO={algo}"], False)
 
 def run_case(overrides, host: bool):
     """`-> (state leaves [list of arrays], metrics {name: [seeds, ITERS]})`."""
-    from imap_jax.config import parse_overrides
-    from imap_jax.host import Runner
+    from imap_jax import Runner, parse_overrides
 
     config = parse_overrides(TINY + overrides + [f"TOTAL_STEPS={ITERS * 4 * 8}"])
     runner = Runner(config)
@@ -53,22 +53,24 @@ def run_case(overrides, host: bool):
     return leaves, {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
 
 
-def digest(path: str) -> None:
+def digest(path: str, cases=CASES) -> None:
     arrays = {}
-    for i, (name, overrides, host) in enumerate(CASES):
+    for i, (name, overrides, host) in enumerate(cases):
         leaves, metrics = run_case(overrides, host)
         arrays[f"{name}|leaves"] = np.array(len(leaves))
         arrays.update({f"{name}|leaf{j:03d}": x for j, x in enumerate(leaves)})
         arrays.update({f"{name}|metric|{k}": v for k, v in metrics.items()})
-        print(f"[{i + 1}/{len(CASES)}] {name}: {len(leaves)} leaves, {len(metrics)} metrics", flush=True)
+        print(f"[{i + 1}/{len(cases)}] {name}: {len(leaves)} leaves, {len(metrics)} metrics", flush=True)
     np.savez(path, **arrays)
     print(f"wrote {path}")
 
 
 def compare(path_a: str, path_b: str) -> int:
+    """Every case both files hold (a file of `ONLY=` cases holds some), array by array."""
     a, b = np.load(path_a), np.load(path_b)
+    cases = [c for c in CASES if f"{c[0]}|leaves" in a.files and f"{c[0]}|leaves" in b.files]
     bad = 0
-    for name, _, _ in CASES:
+    for name, _, _ in cases:
         na, nb = int(a[f"{name}|leaves"]), int(b[f"{name}|leaves"])
         if na != nb:
             print(f"{name}: {na} leaves vs {nb}")
@@ -80,7 +82,7 @@ def compare(path_a: str, path_b: str) -> int:
                  or not np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")]
         print(f"{name}: {'equal' if not diffs else 'DIFFERS: ' + ', '.join(diffs[:6])} ({len(keys)} arrays)")
         bad += bool(diffs)
-    print(f"{len(CASES) - bad} of {len(CASES)} cases bitwise equal")
+    print(f"{len(cases) - bad} of {len(cases)} cases bitwise equal")
     return 1 if bad else 0
 
 
@@ -88,7 +90,12 @@ def main(argv) -> int:
     opts = dict(a.split("=", 1) for a in argv)
     if "COMPARE" in opts:
         return compare(*opts["COMPARE"].split(","))
-    digest(opts.get("OUT", "state_digest.npz"))
+    only = [n for n in opts.get("ONLY", "").split(",") if n]
+    unknown = sorted(set(only) - {c[0] for c in CASES})
+    if unknown:
+        print(f"ONLY: unknown cases {', '.join(unknown)}; the cases are {', '.join(c[0] for c in CASES)}")
+        return 2
+    digest(opts.get("OUT", "state_digest.npz"), [c for c in CASES if not only or c[0] in only])
     return 0
 
 

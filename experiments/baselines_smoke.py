@@ -28,9 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import ACTION_BOUND
-from imap_jax import algorithms
-from imap_jax.config import parse_overrides
-from imap_jax.host import Runner
+from imap_jax import Runner, VARIANTS, parse_overrides
 
 DEFAULT_ENVS = ("halfcheetah_2x3", "protoss_5_vs_5")
 # runs that are a variant plus config overrides (not a separate Variant record)
@@ -52,7 +50,7 @@ DIAGNOSTICS = ("rm/valid_pairs", "rm/pref_acc")
 
 def run_names() -> List[str]:
     """Every registered variant, then the extra runs."""
-    return list(algorithms.VARIANTS) + list(EXTRA_RUNS)
+    return list(VARIANTS) + list(EXTRA_RUNS)
 
 
 def overrides_for(run: str, env: str, total_steps: int, seeds: int, family: str,

@@ -58,7 +58,7 @@ def connect():
     try:
         import ray
     except ImportError:
-        from imap_jax.keys import missing_extra
+        from imap_jax import missing_extra
 
         raise ClusterError(missing_extra("CLUSTER=ray", "ray", "cluster")) from None
     if not ray.is_initialized():

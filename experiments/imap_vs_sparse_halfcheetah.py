@@ -29,8 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from imap_jax.config import parse_overrides  # noqa: E402
-from imap_jax.host import run  # noqa: E402
+from imap_jax import parse_overrides, run  # noqa: E402
 
 # The reduced budget: 200-step episodes (the paper: 1000; ENV_EPISODE_LENGTH=1000 restores it) so
 # that a few hundred thousand steps give about a thousand sparse returns and preference episodes

@@ -51,7 +51,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from envs.combat import features as combat_features
-from imap_jax.config import Config
+from imap_jax import Config
 from imap_jax.judges import registry
 from imap_jax.judges.base import Judge
 from imap_jax.judges.settings import LLM_CACHE_OFF, JudgeSettings

@@ -15,10 +15,7 @@ from typing import List, Sequence
 
 import numpy as np
 
-from imap_jax.checkpoint import CONFIG_FILE, METRICS_FILE
-from imap_jax.config import key_value
-from imap_jax.evaluate import EVAL_FILE
-from imap_jax.train import RETURN_KEY
+from imap_jax import CONFIG_FILE, EVAL_FILE, METRICS_FILE, RETURN_KEY, key_value
 
 OPTIONS = ("out", "window")
 

@@ -33,9 +33,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
-from imap_jax.config import parse_overrides, split_keys  # noqa: E402
-from imap_jax.host import run  # noqa: E402
-from imap_jax.train import Trainer  # noqa: E402
+from imap_jax import Trainer, parse_overrides, run, split_keys  # noqa: E402
 
 
 def dense_step_reward(traj):

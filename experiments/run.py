@@ -161,7 +161,7 @@ def machine() -> str:
 
 def parse(args: Sequence[str]) -> Tuple[Dict[str, str], List[str]]:
     """Split `KEY=value` args into experiment options and Config overrides."""
-    from imap_jax.config import ConfigError, split_keys
+    from imap_jax import ConfigError, split_keys
 
     try:
         opts, overrides = split_keys(args, EXPERIMENT_KEYS)
@@ -185,7 +185,7 @@ def _budget_overrides(budget: str, task: str, seeds: int) -> List[str]:
 
 def score_of(scores: Dict[str, np.ndarray], family: str) -> np.ndarray:
     """`[S]` per-seed score: mean return (MaMuJoCo) or win rate in % (combat)."""
-    from imap_jax.evaluate import WON_KEY
+    from imap_jax import WON_KEY
 
     if family == "combat" and WON_KEY in scores:
         return 100.0 * np.mean(scores[WON_KEY], axis=1)
@@ -279,11 +279,11 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
                 eval_episodes: int) -> List[Dict[str, object]]:
     """Train every seed of one (task, entry); `-> one results row per seed`. A run directory with
     checkpoints is resumed, its learning curve and best policies read back from `EvalLog`."""
-    from imap_jax import host
-    from imap_jax.checkpoint import CKPT_DIR, METRICS_FILE, Checkpointer, config_of
-    from imap_jax.config import parse_overrides
-    from imap_jax.evaluate import load_checkpoint, make_evaluator
-    from imap_jax.train import Trainer
+    import imap_jax
+    from imap_jax import (
+        CKPT_DIR, METRICS_FILE, RETURN_KEY, Checkpointer, Trainer, config_of, load_checkpoint, make_evaluator,
+        parse_overrides,
+    )
 
     config = parse_overrides([f"ENV={task}", *overrides])
     trainer = Trainer(config)   # only its env and policy, for the evaluator
@@ -315,10 +315,10 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
             on_chunk(state, iteration)
     else:
         log.clear()
-    summary = host.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
+    summary = imap_jax.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
     rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
     train_steps = [r["env_steps"] for r in rows]
-    train_curve = np.array([[np.nan if v is None else v for v in r[host.RETURN_KEY + "_per_seed"]]
+    train_curve = np.array([[np.nan if v is None else v for v in r[RETURN_KEY + "_per_seed"]]
                             for r in rows]).T
     steps, curves = log.steps, log.curves()
     absolute_evaluator = jax.jit(jax.vmap(make_evaluator(trainer.env, trainer.policy,
@@ -363,7 +363,7 @@ def episode_fields(episodes: Sequence[Dict[str, np.ndarray]], absolute: Dict[str
     """Seed `s`'s per-episode evaluation scores for the marl-eval file (`report.marl_eval_json`):
     `eval_returns [K][E]` (and `eval_won [K][E]` on combat) at every evaluation, and
     `absolute_returns` / `absolute_won` `[10 E]` of the seed's best policy."""
-    from imap_jax.evaluate import WON_KEY
+    from imap_jax import WON_KEY
 
     fields: Dict[str, object] = {
         "eval_returns": [[float(x) for x in e["return"][s]] for e in episodes],
@@ -527,7 +527,7 @@ def cell_command(name: str, opts: Dict[str, object], argv_rest: Sequence[str], c
 def plan(experiment: Experiment, opts: Dict[str, object], overrides: Sequence[str], tasks: Sequence[str],
          chosen: Sequence[str], out: Path) -> Tuple[List[Cell], List[Tuple[int, str]]]:
     """The cells of the selection (`-> cells, [(index, why skipped)]`)."""
-    from imap_jax.algorithms import VARIANTS
+    from imap_jax import VARIANTS
 
     labels = dict(experiment.entries)
     cells, skipped = [], []
@@ -548,7 +548,7 @@ def plan(experiment: Experiment, opts: Dict[str, object], overrides: Sequence[st
 
 def cell_state(cell: Cell, results: Results, budget: Dict[str, object]) -> str:
     """done (in results.json or cell.json), partial (checkpoints to resume from) or new."""
-    from imap_jax.checkpoint import CKPT_DIR
+    from imap_jax import CKPT_DIR
 
     run_dir = Path(cell.run_dir)
     if results.done(cell.task, cell.label) or finished_rows(run_dir, budget) is not None:

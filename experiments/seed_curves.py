@@ -49,7 +49,7 @@ LABEL_KEYS = ("judge", "rm_warmup", "pref_gamma", "ties", "awbc_beta", "awbc_nor
 
 def label_of(run_dir: Path) -> str:
     """`"<env> <algo>"` and every LABEL_KEYS option the run set away from its default."""
-    from imap_jax.config import Config
+    from imap_jax import Config
 
     cfg = json.loads((run_dir / "config.json").read_text())
     defaults = {f.name: f.default for f in dataclasses.fields(Config)}
@@ -92,7 +92,7 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
 
 
 def main(argv: Sequence[str]) -> int:
-    from imap_jax.config import split_keys
+    from imap_jax import split_keys
 
     dirs = [a for a in argv if "=" not in a]
     own, _ = split_keys([a for a in argv if "=" in a], ("out", "keys", "every"))

@@ -22,7 +22,7 @@ from typing import Dict, Sequence
 import numpy as np
 
 from experiments.seed_curves import load_rows
-from imap_jax.keys import key_value
+from imap_jax import key_value
 
 UPDATE_KEYS = ("adv/raw_std", "ppo/approx_kl", "ppo/clip_frac", "ppo/grad_norm", "ppo/value_loss")
 POLICY_KEYS = ("policy/action_abs", "policy/mean_sat", "policy/action_sat", "policy/std", "ppo/entropy")

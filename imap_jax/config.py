@@ -113,13 +113,13 @@ class Config(PPOSettings, NetworkSettings, RewardModelSettings, PreferenceSettin
         set_("adv_norm", ADV_NORM_ALIASES.get(str(self.adv_norm).lower(), self.adv_norm))
         for key, value in JudgeSettings.of(self).filled(self.out_dir).items():
             set_(key, value)
-        self._validate()
+        self.check()
         set_("num_minibatches", self.batch_size // self.minibatch_size)
         set_("num_iterations", self.total_steps // self.batch_size)
 
-    def _validate(self) -> None:
+    def check(self) -> None:
         """The registries' lookups, each section's own checks, then the run's and those across
-        sections (one sentence each, naming the key)."""
+        sections (one sentence each, naming the key); run once, when the Config is built."""
         variant = algorithms.get_variant(self.algo)
         registry.get_factory(self.judge)
         for section in SECTIONS:

@@ -44,7 +44,7 @@ class Section:
         """This section's keys as `config` (a Config, or any object with these attributes) holds
         them; no checks here (the Config ran `check` when it was built, and a sweep's traced values
         pass through unchanged)."""
-        return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(cls)})
+        return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if f.init})
 
     def check(self) -> None:
         """Raise ConfigError, one sentence naming the key, for a value of this section that cannot

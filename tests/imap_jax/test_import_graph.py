@@ -90,6 +90,50 @@ def test_the_stages_take_their_section_not_the_config():
                 assert "config" not in names, f"{name}:{node.lineno} takes `config`; give it its section"
 
 
+# the host side: files, clocks, processes; the compiled core (every other module) imports none of it
+HOST_SIDE = {"imap_jax.host", "imap_jax.checkpoint", "imap_jax.evaluate", "imap_jax.policy", "imap_jax.sweep",
+             "imap_jax.cli", "imap_jax.__main__"}
+# scripts of experiments/ and benchmarks/ that read internals of the core, and why
+INTERNAL_READERS = {
+    "experiments/reward_model_offline.py": "fits the IPL reward source itself offline (its section, "
+                                           "discounted_sum, gather_episodes, networks.mix)",
+}
+
+
+def test_the_core_imports_nothing_of_the_host_side():
+    modules = _modules()
+    for name, path in modules.items():
+        if name in HOST_SIDE or name == "imap_jax":
+            continue
+        found, _ = _imports(name, path, modules)
+        assert not found & HOST_SIDE, f"core module {name} imports the host side: {sorted(found & HOST_SIDE)}"
+
+
+def test_experiments_and_benchmarks_use_the_public_api():
+    """Scripts import the package through `imap_jax`'s public names (`imap_jax.__all__`) or the
+    judges' wing (`imap_jax.judges`, for the judge tools); INTERNAL_READERS say why they do not."""
+    root = PACKAGE.parent
+    for path in sorted([*root.glob("experiments/*.py"), *root.glob("benchmarks/*.py")]):
+        rel = path.relative_to(root).as_posix()
+        for node in ast.walk(ast.parse(path.read_text(), rel)):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "imap_jax":
+                module = node.module
+                if module.startswith("imap_jax.judges") or rel in INTERNAL_READERS:
+                    continue
+                assert module == "imap_jax", f"{rel}:{node.lineno} imports {module}; use imap_jax's public API"
+                private = [a.name for a in node.names if a.name not in imap_jax.__all__]
+                assert not private, f"{rel}:{node.lineno}: {private} are not in imap_jax.__all__"
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    assert alias.name == "imap_jax" or not alias.name.startswith("imap_jax."), \
+                        f"{rel}:{node.lineno} imports {alias.name}; use imap_jax's public API"
+
+
+def test_the_public_api_names_resolve():
+    for name in imap_jax.__all__:
+        assert getattr(imap_jax, name) is not None, name
+
+
 def _top_level_imports(path):
     """The top-level package of every module `path` imports anywhere in its file (relative
     imports as the package itself)."""
