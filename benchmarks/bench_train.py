@@ -18,7 +18,10 @@ the PPO's own shapes. With COMPARE=fast (default, MaMuJoCo tasks) the same train
 timed with ENV_PHYSICS=fast (MJX), so the default physics' gain is a ratio from one run.
 Extra keys (besides Config keys): ITERS (timed iterations, default 2), MEM_SEEDS (default 5),
 BREAKDOWN (0 or 1), COMPARE (an ENV_PHYSICS value, or none), TIME_SEEDS (1: also time the
-MEM_SEEDS vmapped seeds and project the paper's 10M steps x 5 seeds from that rate).
+MEM_SEEDS vmapped seeds and project the paper's 10M steps x 5 seeds from that rate),
+ACTOR_FROM (a run folder of the same ENV and network sizes: its trained actor, seed 0, is timed
+beside the fresh one, rollout and whole iteration, so the cost of a trained policy's gait, e.g.
+the physics' contacts, is a ratio from one run; the 10M x 5 projection then uses its rate).
 """
 from __future__ import annotations
 
@@ -33,10 +36,10 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from imap_jax import Trainer, parse_overrides  # noqa: E402
+from imap_jax import Trainer, load_policy, parse_overrides  # noqa: E402
 from timing import mean_time  # noqa: E402
 
-BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast", "time_seeds": 1}
+BENCH_KEYS = {"iters": 2, "mem_seeds": 5, "breakdown": 1, "compare": "fast", "time_seeds": 1, "actor_from": ""}
 GIB = 2.0 ** 30
 
 
@@ -88,6 +91,18 @@ def main(argv):
     print(f"rollout  : {sps(t_roll):10.0f} env steps/s (policy + tape)")
     print(f"training : {sps(t_train):10.0f} env steps/s (rollout + reward model + PPO; first call incl. compile {compile_s:.0f} s)")
     print(f"ratio env-only / training = {t_train / t_env:.2f}x; rollout / env-only = {t_roll / t_env:.2f}x")
+    trained = None
+    if extra["actor_from"]:
+        trained = load_policy(extra["actor_from"], seed=0)
+        if trained.env_name != cfg.env:
+            raise SystemExit(f"ACTOR_FROM={extra['actor_from']} is a {trained.env_name} run, not {cfg.env}")
+        actor = trained.params
+        t_roll_trained, _ = mean_time(rollout, actor, state.rollout, key, repeats=extra["iters"])
+        t_train_trained, _ = _time_iterations(trainer, key, extra["iters"], actor)
+        print(f"trained actor ({extra['actor_from']}, iteration {trained.iteration}): rollout "
+              f"{sps(t_roll_trained):10.0f} env steps/s ({t_roll_trained / t_roll:.2f}x the fresh actor's time), "
+              f"training {sps(t_train_trained):10.0f} env steps/s ({t_train_trained / t_train:.2f}x)")
+        trained = actor
     if physics and extra["compare"] != "none" and extra["compare"] != physics:
         other = Trainer(cfg.replace(env_options=tuple(sorted({**cfg.env_kwargs, "physics": extra["compare"]}.items()))))
         t_other, _ = _time_iterations(other, key, extra["iters"])
@@ -119,18 +134,25 @@ def main(argv):
               f"total {total / GIB:.2f} GiB (goal: fits 8 GiB)")
     if extra["time_seeds"]:
         seeded = jax.jit(jax.vmap(trainer.init))(keys)
+        if trained is not None:   # every seed starts from the trained actor
+            seeded = seeded._replace(params=seeded.params._replace(actor=jax.tree_util.tree_map(
+                lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), trained)))
         t_seeds, _ = mean_time(lambda s: chunk(s)[0], seeded, repeats=extra["iters"])
         rate = seeds * steps / t_seeds
         budget = 10e6 * 5 / rate / 3600
-        print(f"{seeds} vmapped seeds: {rate:10.0f} env steps/s in all ({t_seeds:.2f} s per iteration); "
+        print(f"{seeds} vmapped seeds{' (trained actor)' if trained is not None else ''}: "
+              f"{rate:10.0f} env steps/s in all ({t_seeds:.2f} s per iteration); "
               f"the paper's budget (10M steps x 5 seeds) at this rate: {budget:.1f} h (goal <= 2.5 h)")
     print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB")
 
 
-def _time_iterations(trainer, key, iters):
-    """`-> (seconds per iteration, first call incl. compile)` of `trainer.iteration`, jitted."""
+def _time_iterations(trainer, key, iters, actor=None):
+    """`-> (seconds per iteration, first call incl. compile)` of `trainer.iteration`, jitted
+    (from the actor parameters `actor` when given, else the fresh ones)."""
     iterate = jax.jit(trainer.iteration)
     state = jax.jit(trainer.init)(key)
+    if actor is not None:
+        state = state._replace(params=state.params._replace(actor=actor))
     t0 = time.perf_counter()
     state, _ = iterate(state)
     jax.block_until_ready(state)
