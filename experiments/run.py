@@ -32,8 +32,9 @@ paper's). Options: `ENVS=a,b` and `ALGOS=label,label` subsets; `SEEDS`, `EVAL_EP
 `OUT`; any other `KEY=value` is a Config override applied on top of the budget.
 Cells (docs/runs.md, "An experiment's cells on a cluster"): `LIST=true` prints each (task,
 entry) cell with its index, state and the command that runs it alone; `CELL=<index>[,...]` runs
-those; `CLUSTER=ray` sends each cell to the Ray cluster at `RAY_ADDRESS` as one task
-(`experiments/cluster.py`; `CELL_CPUS`, `CELL_GPUS`, `RETRIES`; the `cluster` extra).
+those; `SEED_GROUP=k` makes each group of k seeds of an entry a cell of its own; `CLUSTER=ray`
+sends each cell to the Ray cluster at `RAY_ADDRESS` as one task (`experiments/cluster.py`;
+`CELL_CPUS`, `CELL_GPUS`, `RETRIES`; the `cluster` extra).
 `JUDGE=llm` entries need `LLM_URL` (an OpenAI-compatible server, docs/judges.md), given as a key
 (`LLM_URL=http://...`) or in the environment, and are skipped with a message when neither is set.
 """
@@ -143,7 +144,8 @@ CPU_SEEDS, CPU_EVAL_EPISODES = 3, 8
 BUDGETS = ("reduced", "cpu", "full")
 ABSOLUTE_FACTOR = 10   # marl-eval's absolute metric: the best policy on 10x the evaluation episodes
 EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "restart", "list", "cell",
-                   "cluster", "cell_cpus", "cell_gpus", "retries")
+                   "cluster", "cell_cpus", "cell_gpus", "retries", "seed_group")
+SEED_GROUP_KEY = "seed_group"   # in a row trained by a seed-group cell: the group's size
 CELL_FILE = "cell.json"   # in a run directory: the finished cell's results rows (and its budget)
 CELL_LOCK = "cell.lock"   # held while a process trains the cell
 
@@ -389,9 +391,21 @@ def paper_table(runs: Sequence[Dict[str, object]]) -> str:
 
 
 def replace_entries(runs: Sequence[Dict[str, object]], new: Sequence[Dict[str, object]]) -> List[Dict[str, object]]:
-    """`runs` without any (task, entry) that `new` holds (all its seeds), then `new`."""
-    replaced = {(r["env"], r["algo"]) for r in new}
-    return [r for r in runs if (r["env"], r["algo"]) not in replaced] + list(new)
+    """`runs` without what `new` replaces, then `new`: a (task, entry) of `new` replaces all of
+    its seeds, except rows of a seed group (`SEED_GROUP`), which replace the rows of their own
+    seeds and any rows of that (task, entry) trained without groups."""
+    whole = {(r["env"], r["algo"]) for r in new if SEED_GROUP_KEY not in r}
+    grouped = {(r["env"], r["algo"], r["seed"]) for r in new if SEED_GROUP_KEY in r}
+    grouped_entries = {key[:2] for key in grouped}
+
+    def kept(r) -> bool:
+        entry = (r["env"], r["algo"])
+        if entry in whole:
+            return False
+        if entry in grouped_entries:
+            return SEED_GROUP_KEY in r and (*entry, r["seed"]) not in grouped
+        return True
+    return [r for r in runs if kept(r)] + list(new)
 
 
 def code_version() -> str:
@@ -446,14 +460,17 @@ def locked(path: Path) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class Cell:
-    """One (task, entry) of an experiment: what one process (or one cluster task) trains.
-    `index` numbers the cells of the selection (ENVS x ALGOS, in order), skipped ones included,
-    so `CELL=<index>` names the same cell wherever it runs."""
+    """One (task, entry) of an experiment, or with `SEED_GROUP=k` one group of k of its seeds:
+    what one process (or one cluster task) trains. `index` numbers the cells of the selection
+    (ENVS x ALGOS [x seed groups], in order), skipped ones included, so `CELL=<index>` names the
+    same cell wherever it runs."""
     index: int
     task: str
     label: str
     config: Tuple[str, ...]   # every Config override: the budget's, the entry's, the command's
     run_dir: str
+    seeds: Tuple[int, ...] = ()   # a seed group's seeds (SEED=first SEEDS=k); () = every seed of the entry
+    group: int = 0                # its number among the entry's groups
 
 
 def finished_rows(run_dir: Path, budget: Dict[str, object]) -> Optional[List[Dict[str, object]]]:
@@ -486,6 +503,8 @@ def run_cell(cell: Cell, eval_episodes: int, code: str, budget: Dict[str, object
         rows = train_entry(cell.task, cell.label, cell.config, run_dir, eval_episodes)
         for row in rows:
             row["code"] = code
+            if cell.seeds:
+                row[SEED_GROUP_KEY] = len(cell.seeds)
         tmp = run_dir / (CELL_FILE + ".tmp")
         tmp.write_text(json.dumps({"budget": budget, "task": cell.task, "label": cell.label, "rows": rows}))
         tmp.replace(run_dir / CELL_FILE)
@@ -506,8 +525,10 @@ class Results:
     def _read(self) -> List[Dict[str, object]]:
         return json.loads(self.path.read_text())["runs"] if self.path.exists() else []
 
-    def done(self, task: str, label: str) -> bool:
-        return any(r["env"] == task and r["algo"] == label for r in self.runs)
+    def done(self, task: str, label: str, seeds: Sequence[int] = ()) -> bool:
+        """Whether (task, entry) has rows (with `seeds`: a row of each of those seeds)."""
+        held = {r["seed"] for r in self.runs if r["env"] == task and r["algo"] == label}
+        return set(seeds) <= held if seeds else bool(held)
 
     def record(self, rows: Sequence[Dict[str, object]] = ()) -> None:
         with locked(self.path.with_name(self.path.name + ".lock")):
@@ -519,19 +540,34 @@ class Results:
 
 
 def cell_command(name: str, opts: Dict[str, object], argv_rest: Sequence[str], cell: Cell) -> str:
-    """The command that runs `cell` alone (same budget, options and overrides)."""
+    """The command that runs `cell` alone (same budget, options and overrides; a seed group by
+    its number among its entry's groups)."""
     keep = [a for a in argv_rest if a.split("=", 1)[0].lower() not in ("envs", "algos", "list", "cell", "cluster", "restart")]
-    return shlex.join(["python", "-m", "experiments.run", name, *keep, f"ENVS={cell.task}", f"ALGOS={cell.label}"])
+    group = [f"CELL={cell.group}"] if cell.seeds else []
+    return shlex.join(["python", "-m", "experiments.run", name, *keep, f"ENVS={cell.task}", f"ALGOS={cell.label}",
+                       *group])
+
+
+def seed_groups(seeds: int, group: int, base: int) -> List[Tuple[int, ...]]:
+    """The seeds `base .. base + seeds - 1` in groups of `group` (`[()]`: one cell, no groups)."""
+    if not group:
+        return [()]
+    return [tuple(range(base + first, base + first + group)) for first in range(0, seeds, group)]
 
 
 def plan(experiment: Experiment, opts: Dict[str, object], overrides: Sequence[str], tasks: Sequence[str],
          chosen: Sequence[str], out: Path) -> Tuple[List[Cell], List[Tuple[int, str]]]:
-    """The cells of the selection (`-> cells, [(index, why skipped)]`)."""
-    from imap_jax import VARIANTS
+    """The cells of the selection (`-> cells, [(index, why skipped)]`): one per (task, entry), or
+    with `SEED_GROUP=k` one per group of k seeds, each training `SEED=<its first> SEEDS=k` in a
+    run directory of its own."""
+    from imap_jax import VARIANTS, split_keys
 
     labels = dict(experiment.entries)
     cells, skipped = [], []
-    for index, (task, label) in enumerate((t, a) for t in tasks for a in chosen):
+    base = int(split_keys(overrides, ("seed",))[0].get("seed", 0))
+    groups = seed_groups(opts["seeds"], int(opts.get("seed_group", 0)), base)
+    units = [(t, a, g, seeds) for t in tasks for a in chosen for g, seeds in enumerate(groups)]
+    for index, (task, label, group, seeds) in enumerate(units):
         entry = labels[label]
         algo = next(o.split("=", 1)[1] for o in entry if o.startswith("ALGO="))
         llm_url_given = any(o.startswith(LLM_URL_VAR + "=") for o in overrides)
@@ -540,6 +576,11 @@ def plan(experiment: Experiment, opts: Dict[str, object], overrides: Sequence[st
         elif "JUDGE=llm" in entry and not (llm_url_given or os.environ.get(LLM_URL_VAR)):
             skipped.append((index, f"{task} {label}: skipped, JUDGE=llm needs {LLM_URL_VAR} "
                                    f"(an OpenAI-compatible server, see docs/judges.md)"))
+        elif seeds:   # one seed group: its own seeds and run directory
+            config = (*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides,
+                      f"SEED={seeds[0]}", f"SEEDS={len(seeds)}")
+            run_dir = out / "runs" / f"{task}_{label}_seeds{seeds[0]}-{seeds[-1]}"
+            cells.append(Cell(index, task, label, config, str(run_dir), seeds, group))
         else:
             config = (*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides)
             cells.append(Cell(index, task, label, config, str(out / "runs" / f"{task}_{label}")))
@@ -551,10 +592,14 @@ def cell_state(cell: Cell, results: Results, budget: Dict[str, object]) -> str:
     from imap_jax import CKPT_DIR
 
     run_dir = Path(cell.run_dir)
-    if results.done(cell.task, cell.label) or finished_rows(run_dir, budget) is not None:
+    if results.done(cell.task, cell.label, cell.seeds) or finished_rows(run_dir, budget) is not None:
         return "done"
     ckpt = run_dir / CKPT_DIR
     return "partial" if ckpt.exists() and any(ckpt.iterdir()) else "new"
+
+
+def _seeds_text(cell: Cell) -> str:
+    return f" seeds {cell.seeds[0]}-{cell.seeds[-1]}" if cell.seeds else ""
 
 
 def _flag(opts: Dict[str, object], key: str) -> bool:
@@ -586,6 +631,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if cluster not in ("", "none", "ray"):
         print(f"error: CLUSTER={opts['cluster']} is unknown; use CLUSTER=ray", file=sys.stderr)
         return 2
+    try:
+        group = int(opts.get("seed_group", 0))
+    except ValueError:
+        group = -1
+    if group < 0 or (group and opts["seeds"] % group):
+        print(f"error: SEED_GROUP={opts['seed_group']} must divide SEEDS={opts['seeds']} (0 = one cell "
+              f"per entry)", file=sys.stderr)
+        return 2
+    opts["seed_group"] = group
     out = Path(opts.get("out", "runs/experiments")) / f"{experiment.name}_{opts['budget']}"
     results_path = out / "results.json"
     restart = _flag(opts, "restart")
@@ -620,8 +674,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     todo = []
     for cell in cells:
-        if not restart and results.done(cell.task, cell.label):
-            print(f"[{experiment.name}] {cell.task} {cell.label}: already in {results_path}, skipped")
+        if not restart and results.done(cell.task, cell.label, cell.seeds):
+            print(f"[{experiment.name}] {cell.task} {cell.label}{_seeds_text(cell)}: already in {results_path}, skipped")
             continue
         rows = None if restart else finished_rows(Path(cell.run_dir), budget)
         if rows is not None:   # finished by an earlier process that died before recording it
@@ -650,8 +704,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return 2
     else:
         for cell in todo:
-            print(f"[{experiment.name}] {cell.task} {cell.label}: training {opts['seeds']} seeds ({opts['budget']})",
-                  flush=True)
+            print(f"[{experiment.name}] {cell.task} {cell.label}: training "
+                  f"{_seeds_text(cell).strip() or str(opts['seeds']) + ' seeds'} ({opts['budget']})", flush=True)
             finished(cell, run_cell(cell, opts["eval_episodes"], code, budget, reuse=not restart))
     results.record()
     if results.runs:

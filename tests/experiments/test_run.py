@@ -148,3 +148,44 @@ def test_a_killed_and_resumed_entry_keeps_every_evaluation_step(tmp_path, monkey
     for a, b in zip(rows, again):
         for key in ("steps", "curve", "final", "eval_returns", "absolute_returns", "absolute_step"):
             assert a[key] == b[key], key
+
+
+def test_rows_of_a_seed_group_replace_only_their_seeds():
+    def row(algo, seed, group=None):
+        r = {"env": "toy_discrete", "algo": algo, "seed": seed, "final": float(seed)}
+        return r if group is None else {**r, run.SEED_GROUP_KEY: group}
+
+    runs = [row("imap", 0, 1), row("imap", 1, 1), row("imap_ga", 0), row("imap_ga", 1)]
+    new = run.replace_entries(runs, [{**row("imap", 1, 1), "final": 9.0}])
+    assert [(r["algo"], r["seed"], r["final"]) for r in new] == [
+        ("imap", 0, 0.0), ("imap_ga", 0, 0.0), ("imap_ga", 1, 1.0), ("imap", 1, 9.0)]
+    # a group's rows drop the rows of their entry trained without groups (other draws of the seeds)
+    assert [r["seed"] for r in run.replace_entries(runs, [row("imap_ga", 0, 1)]) if r["algo"] == "imap_ga"] == [0]
+    # an entry trained without groups replaces all of its seeds, grouped or not
+    assert [r["seed"] for r in run.replace_entries(runs, [row("imap", 0)]) if r["algo"] == "imap"] == [0]
+
+
+def test_seed_groups_are_cells_of_their_own(tmp_path, capsys):
+    """`SEED_GROUP=1 SEEDS=2`: each seed of an entry is a cell (its own run directory, SEED=s
+    SEEDS=1), listed with the command that runs it alone; the merged results hold both seeds; a
+    rerun skips both; a group size that does not divide SEEDS is refused."""
+    args = ["toy", "ENVS=toy_discrete", "ALGOS=sparse_mappo", "SEEDS=2", "SEED_GROUP=1", "EVAL_EPISODES=2",
+            f"OUT={tmp_path}"]
+    assert run.main(args + ["LIST=true"]) == 0
+    listed = [line.split("\t") for line in capsys.readouterr().out.strip().splitlines()]
+    assert [(c[0], c[3]) for c in listed] == [("0", "new"), ("1", "new")]
+    assert listed[1][4].endswith("ENVS=toy_discrete ALGOS=sparse_mappo CELL=1") and "SEED_GROUP=1" in listed[1][4]
+    assert run.main(args + ["CELL=1"]) == 0
+    results = json.loads((tmp_path / "toy_reduced" / "results.json").read_text())
+    assert [(r["seed"], r[run.SEED_GROUP_KEY]) for r in results["runs"]] == [(1, 1)]
+    assert run.main(args) == 0   # seed 1 is done: only seed 0 trains
+    out = capsys.readouterr().out
+    assert "seeds 1-1: already in" in out and "training seeds 0-0" in out
+    results = json.loads((tmp_path / "toy_reduced" / "results.json").read_text())
+    assert sorted(r["seed"] for r in results["runs"]) == [0, 1]
+    runs = sorted(p.name for p in (tmp_path / "toy_reduced" / "runs").iterdir())
+    assert runs == ["toy_discrete_sparse_mappo_seeds0-0", "toy_discrete_sparse_mappo_seeds1-1"]
+    assert json.loads((tmp_path / "toy_reduced" / "runs" / runs[1] / "config.json").read_text())["seed"] == 1
+    assert run.main(args + ["LIST=true"]) == 0
+    assert [line.split("\t")[3] for line in capsys.readouterr().out.strip().splitlines()] == ["done", "done"]
+    assert run.main(args[:-1] + ["SEED_GROUP=3", f"OUT={tmp_path}"]) == 2
