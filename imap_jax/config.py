@@ -82,8 +82,8 @@ class Config(PPOSettings, NetworkSettings, RewardModelSettings, PreferenceSettin
     gae_lambda: float = 0.95
     local_delta: str = "exact"
     share_params: bool = True   # one set of weights for every agent: actors, critic inputs, q_i / v_i
-    split_update: bool = False
     # host loop
+    split_update: bool = False  # collect -> labels on the host -> learn, with any judge (JUDGE=llm always)
     chunk_iters: int = 10
     out_dir: str = "runs"
     # checkpoints and the NaN guard (imap_jax/host.py, docs/runs.md)
