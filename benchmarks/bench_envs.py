@@ -4,6 +4,7 @@
     make bench-envs TASKS=halfcheetah_2x3 BATCH=256,2048 STEPS=20
     make bench-envs MODE=drift                        # presets' deviation from faithful / native
     make bench-envs QUICK=1                           # one small batch, fewer repeats
+    make bench-envs TASKS=ant_2x4 BATCH=2048 COLUMNS=rollout,native   # the CPU columns only
     make bench-envs MODE=options TASKS=halfcheetah_2x3 BATCH=1024   # solver / model options
 
 MODE=speed prints env steps/s (one env step = frame_skip physics steps) for
@@ -56,6 +57,7 @@ DEFAULTS = {
     "REPEATS": "2",
     "THREADS": str(available_threads()),
     "QUICK": "0",
+    "COLUMNS": "rollout,native,mjx,raw",   # MODE=speed: which columns to time (the others print -)
     "DRIFT_TASKS": "halfcheetah_2x3,hopper_3x1,swimmer_2x1,reacher_2x1",
     "DRIFT_STATES": "200",
     "DRIFT_EPISODES": "4",
@@ -138,18 +140,26 @@ def speed(args):
             f" {'native/rollout':>14} {'native/mjx':>10}")
     print(head)
     print("-" * len(head))
+    columns = set(args["COLUMNS"].split(","))
+    unknown = columns - {"rollout", "native", "mjx", "raw"}
+    if unknown:
+        raise SystemExit(f"COLUMNS: unknown {', '.join(sorted(unknown))}; choose from rollout, native, mjx, raw")
+    nan = float("nan")
     for name in args["TASKS"].split(","):
         native = mamujoco.make(name, physics="native")
         mjx_env = mamujoco.make(name, physics=ACCELERATOR_PHYSICS)
         fs = native.task.frame_skip
         for batch in batches:
             key = jax.random.PRNGKey(0)
-            peer = native_steps_per_s(native.model, fs, batch, steps, threads, repeats)
-            _, t_nat = best_time(lambda f=env_fn(native, batch, steps): f(key), repeats)
-            _, t_mjx = best_time(lambda f=env_fn(mjx_env, batch, steps): f(key), repeats)
-            _, t_raw = best_time(lambda f=raw_mjx_fn(mjx_env.model, fs, batch, steps): f(key),
-                                 repeats)
-            ours, mjx_rate, raw = (batch * steps / t for t in (t_nat, t_mjx, t_raw))
+            rate = lambda t: batch * steps / t  # noqa: E731
+
+            def timed(column, make_fn):   # env steps/s of a column, NaN when it is not asked for
+                return rate(best_time(lambda f=make_fn(): f(key), repeats)[1]) if column in columns else nan
+            peer = (native_steps_per_s(native.model, fs, batch, steps, threads, repeats)
+                    if "rollout" in columns else nan)
+            ours = timed("native", lambda: env_fn(native, batch, steps))
+            mjx_rate = timed("mjx", lambda: env_fn(mjx_env, batch, steps))
+            raw = timed("raw", lambda: raw_mjx_fn(mjx_env.model, fs, batch, steps))
             print(f"{name:16} {batch:>6} {peer:>9.0f} {ours:>9.0f} {mjx_rate:>9.0f} {raw:>9.0f}"
                   f" {ours / peer:>14.3f} {ours / mjx_rate:>10.2f}", flush=True)
 
