@@ -17,6 +17,11 @@ under the current policy (the training state is not changed) and prints, per see
 
 Any Config key overrides `experiments/imap_vs_sparse_halfcheetah.REDUCED_BUDGET`; `DIAG_EVERY=<iters>`.
 Writes `runs/reward_diagnostics_<time>/diagnostics.jsonl` (one line per seed and check) beside the run.
+
+    .venv/bin/python experiments/reward_diagnostics.py RUN=<run folder>            # no training
+
+With `RUN=` the same diagnostics are computed, one line per seed, at every checkpoint a finished
+or running run folder keeps (`CKPT_KEEP`, default the last 3), from its saved TrainState.
 """
 from __future__ import annotations
 
@@ -33,7 +38,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
-from imap_jax import Trainer, parse_overrides, run, split_keys  # noqa: E402
+from imap_jax import (  # noqa: E402
+    CKPT_DIR, Checkpointer, Trainer, load_checkpoint, parse_overrides, run, split_keys,
+)
 
 
 def dense_step_reward(traj):
@@ -81,8 +88,27 @@ def make_diagnose(trainer: Trainer):
     return jax.jit(jax.vmap(diagnose))
 
 
+def diagnose_run(run_dir: Path) -> None:
+    """The diagnostics at each checkpoint `run_dir` keeps, one JSON line per seed (printed)."""
+    config, _, state, _ = load_checkpoint(run_dir)
+    diagnose = make_diagnose(Trainer(config))
+    ckpt = Checkpointer(run_dir / CKPT_DIR)
+    steps = ckpt.steps()
+    ckpt.close()
+    for step in steps:
+        _, _, state, iteration = load_checkpoint(run_dir, step)
+        d = jax.device_get(diagnose(state))
+        for s in range(config.seeds):
+            row = {"run": run_dir.name, "iteration": int(iteration), "seed": s,
+                   **{k: np.asarray(v[s]).round(4).tolist() for k, v in d.items()}}
+            print(json.dumps(row), flush=True)
+
+
 def main(argv):
-    own, overrides = split_keys(argv, ("diag_every",))
+    own, overrides = split_keys(argv, ("diag_every", "run"))
+    if "run" in own:
+        diagnose_run(Path(own["run"]))
+        return
     cfg = parse_overrides(list(REDUCED_BUDGET) + ["ALGO=imap"] + overrides)
     every = int(own["diag_every"]) if "diag_every" in own else cfg.chunk_iters
     out = Path("runs") / f"reward_diagnostics_{time.strftime('%Y%m%d_%H%M%S', time.gmtime())}"
