@@ -35,3 +35,21 @@ def test_seed_finals_and_curves_figure(tmp_path):
     np.testing.assert_allclose(seed_finals(rets), [18.0, -18.0])   # last 10% = 2 rows, one finite
     plot(tmp_path, ["a", "b"])
     assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_reward_diagnostics_of_a_run_folders_checkpoints(tmp_path, capsys):
+    """`reward_diagnostics.py RUN=<folder>`: one JSON line per seed at each kept checkpoint, read
+    from the saved TrainStates (no training): correlations in [-1, 1], one entry per agent."""
+    from experiments import run as experiments_run
+    from experiments.reward_diagnostics import main
+    from imap_jax import parse_overrides
+    from imap_jax import run as train
+
+    cfg = parse_overrides(["ENV=toy_continuous", "ALGO=imap", "SEEDS=2", *experiments_run.TOY])   # 4 iterations
+    train(cfg, run_dir=tmp_path / "toy", progress=False)
+    main([f"RUN={tmp_path / 'toy'}"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in (2, 4) for s in (0, 1)]
+    for r in rows:
+        assert -1.0 <= r["corr_R_env"] <= 1.0 and len(r["corr_A_Atot"]) == len(r["w"]) == 2
+        assert all(-1.0 <= c <= 1.0 for c in r["corr_A_Atot"]) and r["adv/prop42_gap"] < 1e-4
