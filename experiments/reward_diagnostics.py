@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
 from imap_jax import (  # noqa: E402
-    CKPT_DIR, Checkpointer, Trainer, load_checkpoint, parse_overrides, run, split_keys,
+    CKPT_DIR, Checkpointer, Trainer, config_of, load_checkpoint, parse_overrides, run, split_keys,
 )
 
 
@@ -90,7 +90,7 @@ def make_diagnose(trainer: Trainer):
 
 def diagnose_run(run_dir: Path) -> None:
     """The diagnostics at each checkpoint `run_dir` keeps, one JSON line per seed (printed)."""
-    config, _, state, _ = load_checkpoint(run_dir)
+    config = config_of(run_dir)
     diagnose = make_diagnose(Trainer(config))
     ckpt = Checkpointer(run_dir / CKPT_DIR)
     steps = ckpt.steps()
