@@ -576,14 +576,11 @@ def plan(experiment: Experiment, opts: Dict[str, object], overrides: Sequence[st
         elif "JUDGE=llm" in entry and not (llm_url_given or os.environ.get(LLM_URL_VAR)):
             skipped.append((index, f"{task} {label}: skipped, JUDGE=llm needs {LLM_URL_VAR} "
                                    f"(an OpenAI-compatible server, see docs/judges.md)"))
-        elif seeds:   # one seed group: its own seeds and run directory
-            config = (*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides,
-                      f"SEED={seeds[0]}", f"SEEDS={len(seeds)}")
-            run_dir = out / "runs" / f"{task}_{label}_seeds{seeds[0]}-{seeds[-1]}"
-            cells.append(Cell(index, task, label, config, str(run_dir), seeds, group))
-        else:
-            config = (*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides)
-            cells.append(Cell(index, task, label, config, str(out / "runs" / f"{task}_{label}")))
+        else:   # a seed group trains its own seeds in a run directory of its own
+            group_keys = (f"SEED={seeds[0]}", f"SEEDS={len(seeds)}") if seeds else ()
+            suffix = f"_seeds{seeds[0]}-{seeds[-1]}" if seeds else ""
+            config = (*_budget_overrides(opts["budget"], task, opts["seeds"]), *entry, *overrides, *group_keys)
+            cells.append(Cell(index, task, label, config, str(out / "runs" / f"{task}_{label}{suffix}"), seeds, group))
     return cells, skipped
 
 
