@@ -21,7 +21,7 @@ __all__ = ["EnvState", "UnknownNameError", "make", "names", "family_of", "check_
 _FAMILIES: Dict[str, Tuple[str, ...]] = {
     "envs.mamujoco": (
         "halfcheetah_2x3", "halfcheetah_6x1", "hopper_3x1", "swimmer_2x1", "reacher_2x1",
-        "walker2d_2x3", "ant_2x4", "ant_2x4d", "ant_4x2",
+        "walker2d_2x3", "ant_2x4", "ant_2x4d", "ant_4x2", "humanoid_9_8", "humanoidstandup_9_8",
     ),
     "envs.combat": tuple(
         f"{race}_{size}"
@@ -40,6 +40,11 @@ ALIASES: Dict[str, str] = {
     "reacher": "reacher_2x1",
     "walker2d": "walker2d_2x3",
     "ant": "ant_2x4",
+    "humanoid": "humanoid_9_8",
+    "humanoidstandup": "humanoidstandup_9_8",
+    # mamujoco_v1's (and MABrax's) spelling of the Humanoids' partition (quote it in a shell)
+    "humanoid_9|8": "humanoid_9_8",
+    "humanoidstandup_9|8": "humanoidstandup_9_8",
 }
 
 

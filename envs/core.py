@@ -45,7 +45,9 @@ import numpy as np
 from flax import struct
 
 
-ACTION_BOUND = 1.0  # continuous actions lie in [-1, 1] (every MaMuJoCo actuator's control range)
+# the policies' continuous action range: actions are clipped to [-1, 1] before env.step. Every
+# MaMuJoCo actuator takes [-1, 1] but the Humanoids' ([-0.4, 0.4]), which their env clips to.
+ACTION_BOUND = 1.0
 
 
 @struct.dataclass
@@ -129,13 +131,32 @@ def batch_rollout(env, num_envs: int, num_steps: int, act: Callable, record: Cal
     return run
 
 
+def action_range(env, agent: int) -> Tuple[float, float]:
+    """`(low, high)` of agent `agent`'s continuous actions: the env's control range
+    (`action_low / action_high [N, A]`, MaMuJoCo) where it has one, else +-ACTION_BOUND. Raises
+    ValueError if the agent's entries have different ranges (no task here has)."""
+    low = getattr(env, "action_low", None)
+    if low is None:
+        return -ACTION_BOUND, ACTION_BOUND
+    size = env.action_sizes[agent]
+    lows, highs = np.unique(low[agent, :size]), np.unique(env.action_high[agent, :size])
+    if len(lows) != 1 or len(highs) != 1:
+        raise ValueError(f"{env.name}: agent {agent}'s action entries have different ranges")
+    return float(lows[0]), float(highs[0])
+
+
 def uniform_actions(env, states, key: jax.Array) -> jax.Array:
-    """Random actions of a batch of states `[E]`: continuous `[E, N, A]` uniform in
-    [-ACTION_BOUND, ACTION_BOUND]; discrete `[E, N]` uniform over each agent's available actions."""
+    """Random actions of a batch of states `[E]`: continuous `[E, N, A]` uniform in each
+    agent's `action_range` (padding entries in [-ACTION_BOUND, ACTION_BOUND]); discrete `[E, N]`
+    uniform over each agent's available actions."""
     batch = states.avail_actions.shape[0]
     if not env.discrete:
+        low = np.full((env.num_agents, env.action_size), -ACTION_BOUND, np.float32)
+        high = -low
+        for i in range(env.num_agents):
+            low[i, : env.action_sizes[i]], high[i, : env.action_sizes[i]] = action_range(env, i)
         return jax.random.uniform(key, (batch, env.num_agents, env.action_size), jnp.float32,
-                                  -ACTION_BOUND, ACTION_BOUND)
+                                  low, high)
     logits = jnp.where(states.avail_actions, 0.0, -jnp.inf)
     return jax.random.categorical(key, logits).astype(jnp.int32)
 

@@ -34,9 +34,8 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from envs.core import EnvState
+from envs.core import EnvState, action_range
 
-ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 
 
 class Discrete:
@@ -88,8 +87,8 @@ class JaxMARLEnv:
         if env.discrete:
             self.action_spaces = {a: Discrete(env.num_actions) for a in self.agents}
         else:
-            self.action_spaces = {a: Box(ACTION_LOW, ACTION_HIGH, (size,))
-                                  for a, size in zip(self.agents, env.action_sizes)}
+            self.action_spaces = {a: Box(*action_range(env, i), (size,))
+                                  for i, (a, size) in enumerate(zip(self.agents, env.action_sizes))}
 
     def __repr__(self):
         return f"JaxMARLEnv({self.env.name!r}, agents={self.num_agents})"

@@ -15,8 +15,9 @@ Spaces come from the env contract (`envs/core.py`):
   observation  Box(-inf, inf, (obs_size,), float32): the contract's padded row with the one-hot
                agent id (the same for every agent); with `action_mask='observation'` a Dict
                {'observation': that Box, 'action_mask': Box(0, 1, (num_actions,), int8)}.
-  action       discrete: Discrete(num_actions); continuous: Box(-1, 1, (action_sizes[i],),
-               float32) (every MaMuJoCo actuator's control range is [-1, 1]).
+  action       discrete: Discrete(num_actions); continuous: Box(low, high, (action_sizes[i],),
+               float32), the agent's control range (`envs.core.action_range`: [-1, 1] on
+               every MaMuJoCo robot but the Humanoids, [-0.4, 0.4]).
   state        `state_space` Box(-inf, inf, (state_size,), float32); `state()` returns the
                contract's `global_state` (after a step, the state that step reached).
 
@@ -53,9 +54,9 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 import envs
+from envs.core import action_range
 
 MASK_PLACES = ("info", "observation")
-ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 
 
 def _outputs(state, reached: bool) -> Dict[str, Any]:
@@ -161,8 +162,8 @@ class PettingZooEnv(ParallelEnv):
     def _action_space(self, i: int) -> gymnasium.Space:
         if self.env.discrete:
             return gymnasium.spaces.Discrete(self.env.num_actions)
-        return gymnasium.spaces.Box(ACTION_LOW, ACTION_HIGH, (self.env.action_sizes[i],),
-                                    np.float32)
+        low, high = action_range(self.env, i)
+        return gymnasium.spaces.Box(low, high, (self.env.action_sizes[i],), np.float32)
 
     def observation_space(self, agent: str) -> gymnasium.Space:
         return self.observation_spaces[agent]

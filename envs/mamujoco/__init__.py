@@ -51,7 +51,7 @@ def check_options(name: str, **overrides) -> None:
 def make(name: str, **overrides) -> MaMuJoCoEnv:
     """Build task `name` (or an alias); raises `envs.core.UnknownNameError` for unknown names."""
     name = ALIASES.get(name, name)
-    robot, _, partition = name.rpartition("_")
+    robot, _, partition = name.partition("_")   # robot names have no "_"; partitions may
     if robot not in TASKS:
         raise unknown_name("MaMuJoCo task", name, NAMES + tuple(ALIASES))
     check_options(name, **overrides)

@@ -14,6 +14,7 @@ Physics backends (`physics=`):
 """
 from __future__ import annotations
 
+import copy
 import os
 from typing import Dict, Tuple
 
@@ -92,6 +93,17 @@ def load_model(task: Task, physics: str) -> mujoco.MjModel:
     return model
 
 
+def mjx_solvable(model: mujoco.MjModel) -> mujoco.MjModel:
+    """`model` as MJX can take it: MJX has no PGS solver (the Humanoids' XML asks for it), so a
+    PGS model becomes a copy with MJX's Newton solver (its iteration counts kept). The native
+    engine keeps the XML's solver; MJX's Humanoid is therefore not MuJoCo's (docs/envs.md)."""
+    if model.opt.solver != mujoco.mjtSolver.mjSOL_PGS:
+        return model
+    model = copy.deepcopy(model)
+    model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    return model
+
+
 class MaMuJoCoEnv:
     """A MaMuJoCo task on native MuJoCo or MJX. Build with `envs.mamujoco.make(name, **overrides)`.
 
@@ -119,9 +131,8 @@ class MaMuJoCoEnv:
             raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
         self.model = load_model(task, physics)
-        self.mjx_model = mjx.put_model(self.model)
-        self.native = (NativePhysics(self.model, task.frame_skip, task.needs_kinematics,
-                                     post_constraint=task.post_constraint)
+        self.mjx_model = mjx.put_model(mjx_solvable(self.model))
+        self.native = (NativePhysics(self.model, task.frame_skip, task.data_fields)
                        if self.physics == NATIVE else None)
         self.dt = float(self.model.opt.timestep * task.frame_skip)
         self._data0 = mjx.make_data(self.mjx_model).replace(time=jnp.zeros((), jnp.float32))
@@ -189,13 +200,23 @@ class MaMuJoCoEnv:
         return obs, f[self._global_index]
 
     def data_of(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-        """`mjx.Data` of a physical state, with forward kinematics where observations need it."""
+        """`mjx.Data` of a physical state, with the parts of MuJoCo's forward pass that the
+        task's `data_fields` need (what Gymnasium's reset reads after `mj_forward`): forward
+        kinematics for body positions, `com_pos` for `subtree_com` and `cinert`, `com_vel` for
+        `cvel`. `qfrc_actuator` and `cfrc_ext` stay 0, as after a reset (no control, and
+        `mj_forward` does not run `mj_rnePostConstraint`)."""
         qpos = qpos.astype(jnp.float32)
         d = self._data0.replace(qpos=qpos, qvel=qvel.astype(jnp.float32))
+        fields = set(self.task.data_fields)
         if self.task.needs_kinematics:
             # mjx.kinematics writes free joints' normalised quaternions into qpos; MuJoCo's
             # mj_forward leaves qpos as it is (Ant's reset noise unnormalises the quaternion)
-            d = mjx.kinematics(self.mjx_model, d).replace(qpos=qpos)
+            d = mjx.kinematics(self.mjx_model, d)
+            if fields & {"subtree_com", "cinert", "cvel"}:
+                d = mjx.com_pos(self.mjx_model, d)
+            if "cvel" in fields:
+                d = mjx.com_vel(self.mjx_model, d)
+            d = d.replace(qpos=qpos)
         return d
 
     def observe_qpos_qvel(self, qpos: jax.Array, qvel: jax.Array) -> Tuple[jax.Array, jax.Array]:

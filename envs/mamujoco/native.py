@@ -65,20 +65,44 @@ class NativeCarryState(NativePhysicsState):
     before: jax.Array
 
 
+# the `mjData` fields a task may read after a step (`Task.data_fields`), by shape: `[nbody, w]`
+# or `[nv]`
+BODY_FIELDS = {"xpos": 3, "xipos": 3, "subtree_com": 3, "cinert": 10, "cvel": 6, "cfrc_ext": 6}
+DOF_FIELDS = ("qfrc_actuator",)
+POST_CONSTRAINT_FIELDS = ("cfrc_ext",)   # filled by `mj_rnePostConstraint`, not by `mj_step`
+
+
 @struct.dataclass
 class NativeData:
     """The fields of `mjx.Data` the tasks read, after a native step (float32).
 
-    `xpos` `[nbody, 3]` describes the state before the last substep, as `mj_step` leaves it (and
-    as Gymnasium reads it); zeros unless the task needs body positions. `cfrc_ext`
-    `[nbody, 6]`: `mj_rnePostConstraint`'s external forces after the step, as Gymnasium computes
-    them (its `do_simulation` calls it after `mj_step`); zeros unless the task reads them.
+    Body fields (`xpos`, `xipos`, `subtree_com` `[nbody, 3]`, `cinert` `[nbody, 10]`, `cvel`
+    `[nbody, 6]`) and `qfrc_actuator` `[nv]` are as `mj_step` leaves them (and as Gymnasium reads
+    them): computed by the forward pass of the last substep, i.e. they describe the state before
+    it. `cfrc_ext` `[nbody, 6]`: `mj_rnePostConstraint`'s external forces after the step, as
+    Gymnasium computes them (its `do_simulation` calls it after `mj_step`). A field the task does
+    not read is None, except `xpos` (zeros).
     """
 
     qpos: jax.Array
     qvel: jax.Array
     xpos: jax.Array
     cfrc_ext: jax.Array | None = None
+    xipos: jax.Array | None = None
+    subtree_com: jax.Array | None = None
+    cinert: jax.Array | None = None
+    cvel: jax.Array | None = None
+    qfrc_actuator: jax.Array | None = None
+
+
+def field_shape(model: mujoco.MjModel, name: str) -> Tuple[int, ...]:
+    """Shape of one env's `mjData` field `name` (one of `BODY_FIELDS` or `DOF_FIELDS`)."""
+    if name in BODY_FIELDS:
+        return (model.nbody, BODY_FIELDS[name])
+    if name in DOF_FIELDS:
+        return (model.nv,)
+    raise ValueError(f"native physics does not return mjData.{name}; it returns "
+                     f"{sorted(BODY_FIELDS) + list(DOF_FIELDS)}")
 
 
 def f64_bits(x: jax.Array) -> jax.Array:
@@ -116,22 +140,26 @@ class NativePhysics:
         automatic reset on numerical blow-ups is switched off so that a blow-up shows as NaN
         (the env then ends the episode, as it does on MJX).
       frame_skip: physics steps per env step.
-      needs_xpos: return body positions (Reacher's fingertip).
+      fields: the `mjData` fields to return after a step besides qpos and qvel (`BODY_FIELDS`,
+        `DOF_FIELDS`; `Task.data_fields`).
       nthread: engine threads; default every core this process may use.
-      post_constraint: also return `cfrc_ext`, after `mj_rnePostConstraint` on each
-        simulation's data as `mj_step` left it (Ant). `mujoco.batch` offers no such call, so
-        these tasks step one `MjData` per simulation on a pool of Python threads (MuJoCo
-        releases the GIL inside `mj_step`); the state rows are the same.
+
+    A task that reads `cfrc_ext` (Ant, the Humanoids) gets it after `mj_rnePostConstraint` on
+    each simulation's data as `mj_step` left it. `mujoco.batch` offers no such call, so these
+    tasks step one `MjData` per simulation on a pool of Python threads (MuJoCo releases the GIL
+    inside `mj_step`); the state rows are the same.
     """
 
-    def __init__(self, model: mujoco.MjModel, frame_skip: int, needs_xpos: bool,
-                 nthread: int | None = None, post_constraint: bool = False):
+    def __init__(self, model: mujoco.MjModel, frame_skip: int, fields: Tuple[str, ...] = (),
+                 nthread: int | None = None):
         if sys.byteorder != "little":
             raise RuntimeError("physics='native' carries float64 bits as little-endian words")
         self.model = copy.deepcopy(model)
         self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
-        self.frame_skip, self.needs_xpos = int(frame_skip), bool(needs_xpos)
-        self.post_constraint = bool(post_constraint)
+        self.frame_skip = int(frame_skip)
+        self.fields = tuple(fields)
+        self.shapes = {name: field_shape(self.model, name) for name in self.fields}
+        self.post_constraint = any(f in POST_CONSTRAINT_FIELDS for f in self.fields)
         self.nthread = int(nthread or available_threads())
         probe = mj_batch.Batch(self.model, 1, nthread=1)
         offsets = {int(c): probe._component(c) for c in CARRIED}
@@ -194,30 +222,24 @@ class NativePhysics:
         lead = rows.shape[:-1]
         out = (jax.ShapeDtypeStruct(rows.shape, jnp.uint32),
                jax.ShapeDtypeStruct(lead + (self.nq,), jnp.float32),
-               jax.ShapeDtypeStruct(lead + (self.nv,), jnp.float32),
-               jax.ShapeDtypeStruct(lead + ((self.nbody, 3) if self.needs_xpos else (0, 3)),
-                                    jnp.float32))
-        if self.post_constraint:
-            out = out + (jax.ShapeDtypeStruct(lead + (self.nbody, 6), jnp.float32),)
-            new_rows, qpos, qvel, xpos, cfrc = jax.pure_callback(
-                self._host_step_each, out, rows, ctrl.astype(jnp.float32),
-                vmap_method="broadcast_all")
-        else:
-            new_rows, qpos, qvel, xpos = jax.pure_callback(
-                self._host_step, out, rows, ctrl.astype(jnp.float32),
-                vmap_method="broadcast_all")
-            cfrc = None
-        if not self.needs_xpos:
-            xpos = jnp.zeros(lead + (self.nbody, 3), jnp.float32)
-        return new_rows, NativeData(qpos=qpos, qvel=qvel, xpos=xpos, cfrc_ext=cfrc)
+               jax.ShapeDtypeStruct(lead + (self.nv,), jnp.float32))
+        out = out + tuple(jax.ShapeDtypeStruct(lead + self.shapes[f], jnp.float32)
+                          for f in self.fields)
+        host = self._host_step_each if self.post_constraint else self._host_step
+        new_rows, qpos, qvel, *values = jax.pure_callback(
+            host, out, rows, ctrl.astype(jnp.float32), vmap_method="broadcast_all")
+        read = dict(zip(self.fields, values))
+        if "xpos" not in read:
+            read["xpos"] = jnp.zeros(lead + (self.nbody, 3), jnp.float32)
+        return new_rows, NativeData(qpos=qpos, qvel=qvel, **read)
 
     def _batch(self, nsim: int) -> Tuple[mj_batch.Batch, threading.Lock]:
         with self._cache_lock:
             if nsim not in self._batches:
                 b = mj_batch.Batch(self.model, nsim, nthread=min(self.nthread, nsim))
                 b.reset()
-                if self.needs_xpos:
-                    b.bind("xpos")  # registered once: copied out after every call
+                for f in self.fields:
+                    b.bind(f)  # registered once: copied out after every call
                 self._batches[nsim] = (b, threading.Lock())
             return self._batches[nsim]
 
@@ -237,13 +259,16 @@ class NativePhysics:
             new = b.state[:, :self.row_size].copy()
             if failed is not None:   # NaN state: the env ends those episodes as blow-ups
                 new[failed] = np.nan
-            xpos = (b.bind("xpos").astype(np.float32) if self.needs_xpos
-                    else np.zeros((n, 0, 3), np.float32))
+            values = [b.bind(f).astype(np.float32) for f in self.fields]
+        return self._outputs(rows, lead, new, values)
+
+    def _outputs(self, rows, lead, new, values):
+        """The callback's outputs: new rows, float32 qpos and qvel, the fields, shaped `lead`."""
         qpos = new[:, self.qpos_slice].astype(np.float32)
         qvel = new[:, self.qvel_slice].astype(np.float32)
-        return (new.view(np.uint32).reshape(rows.shape), qpos.reshape(lead + (self.nq,)),
-                qvel.reshape(lead + (self.nv,)), xpos.reshape(lead + xpos.shape[1:]))
-
+        return ((new.view(np.uint32).reshape(rows.shape), qpos.reshape(lead + (self.nq,)),
+                 qvel.reshape(lead + (self.nv,)))
+                + tuple(v.reshape(lead + self.shapes[f]) for f, v in zip(self.fields, values)))
 
     def _host_step_each(self, rows: np.ndarray, ctrl: np.ndarray):
         """`_host_step` one `MjData` per simulation, with `mj_rnePostConstraint` after the step."""
@@ -252,8 +277,7 @@ class NativePhysics:
         state = np.ascontiguousarray(rows).reshape(n, -1).view(np.float64)
         ctrl = np.asarray(ctrl, np.float64).reshape(n, self.nu)
         new = np.empty_like(state)
-        xpos = np.zeros((n, self.nbody, 3), np.float32)
-        cfrc = np.zeros((n, self.nbody, 6), np.float32)
+        values = [np.zeros((n,) + self.shapes[f], np.float32) for f in self.fields]
 
         def work(data, lo, hi):
             for i in range(lo, hi):
@@ -266,8 +290,8 @@ class NativePhysics:
                     new[i] = np.nan
                     continue
                 mujoco.mj_getState(self.model, data, new[i], self._spec)
-                xpos[i] = data.xpos
-                cfrc[i] = data.cfrc_ext
+                for f, v in zip(self.fields, values):
+                    v[i] = getattr(data, f)
 
         with self._each_lock:
             bounds = np.linspace(0, n, len(self._datas) + 1).astype(int)
@@ -279,13 +303,7 @@ class NativePhysics:
             else:
                 for f in [self._pool.submit(work, *job) for job in jobs]:
                     f.result()
-        qpos = new[:, self.qpos_slice].astype(np.float32)
-        qvel = new[:, self.qvel_slice].astype(np.float32)
-        if not self.needs_xpos:
-            xpos = np.zeros((n, 0, 3), np.float32)
-        return (new.view(np.uint32).reshape(rows.shape), qpos.reshape(lead + (self.nq,)),
-                qvel.reshape(lead + (self.nv,)), xpos.reshape(lead + xpos.shape[1:]),
-                cfrc.reshape(lead + (self.nbody, 6)))
+        return self._outputs(rows, lead, new, values)
 
 
 def _slice(component: Tuple[int, int]) -> slice:

@@ -16,6 +16,7 @@ from typing import Callable, Dict, Mapping, Tuple
 import jax
 import jax.numpy as jnp
 
+from envs.mamujoco.native import DOF_FIELDS
 from envs.mamujoco.partitions import Graph, Node, Slot
 
 Blocks = Callable[..., Dict[str, jax.Array]]
@@ -44,11 +45,14 @@ class Task:
       global_slots: the single-agent observation, as slots.
       sample_reset: `(key, qpos0 [nq], qvel0 [nv]) -> (qpos, qvel)` Gymnasium's reset noise.
       reward: `(qpos_before [nq], d, ctrl [nu], dt) -> (reward [], unhealthy [] bool)`.
-      needs_kinematics: features read body positions, so a reset state needs forward kinematics.
       progress: `(qpos_start [nq], d) -> []` the last episode feature (x displacement, or the
         fingertip distance for Reacher); `progress_name` names it.
-      post_constraint: features read `cfrc_ext`, which Gymnasium computes with
-        `mj_rnePostConstraint` after `mj_step` (Ant); the env does the same on either engine.
+      data_fields: the `mjData` fields besides qpos and qvel that `blocks`, `reward`, `carry`
+        or `progress` read (`envs.mamujoco.native.BODY_FIELDS`, `DOF_FIELDS`): the native engine
+        returns them after a step, and a reset state computes them (forward kinematics, the
+        centre-of-mass quantities). `cfrc_ext`, which Gymnasium computes with
+        `mj_rnePostConstraint` after `mj_step` (Ant, the Humanoids), is computed the same way
+        on either engine (`post_constraint`).
       carry: `(d) -> [m]` a quantity of the physics data after a step that the next step's
         reward needs (Ant: the torso's x-y position as MuJoCo leaves it, one RK4 stage behind
         the state); `reward` then receives it in place of `qpos_before`. None: not needed.
@@ -64,11 +68,20 @@ class Task:
     global_slots: Tuple[Slot, ...]
     sample_reset: Callable
     reward: Callable
-    needs_kinematics: bool
     progress: Callable
     progress_name: str
-    post_constraint: bool = False
+    data_fields: Tuple[str, ...] = ()
     carry: Callable | None = None
+
+    @property
+    def needs_kinematics(self) -> bool:
+        """A reset state needs forward kinematics (the task reads body quantities)."""
+        return bool(set(self.data_fields) - set(DOF_FIELDS))
+
+    @property
+    def post_constraint(self) -> bool:
+        """The task reads `cfrc_ext`: `mj_rnePostConstraint` after the physics step."""
+        return "cfrc_ext" in self.data_fields
 
 
 def _span(block: str, start: int, stop: int) -> Tuple[Slot, ...]:
@@ -91,6 +104,17 @@ def _x_velocity(qpos_before, d, dt):
 
 def _x_displacement(qpos_start, d):
     return d.qpos[0] - qpos_start[0]
+
+
+def body_field(d, name):
+    """A body field of native data or of `mjx.Data` (`cinert`, `cfrc_ext` sit in its `_impl`)."""
+    impl = getattr(d, "_impl", None)
+    return getattr(impl, name) if hasattr(impl, name) else getattr(d, name)
+
+
+def cfrc_ext(d):
+    """`[nbody, 6]` external forces of native data or of `mjx.Data` (kept in its `_impl`)."""
+    return body_field(d, "cfrc_ext")
 
 
 # ---------------------------------------------------------------- HalfCheetah
@@ -141,7 +165,6 @@ HALFCHEETAH = Task(
     global_slots=_span("qpos", 1, 9) + _span("qvel", 0, 9),
     sample_reset=_cheetah_reset,
     reward=_cheetah_reward,
-    needs_kinematics=False,
     progress=_x_displacement,
     progress_name="x_displacement",
 )
@@ -208,7 +231,6 @@ HOPPER = Task(
     global_slots=_span("qpos", 1, 6) + _span("qvel", 0, 6),
     sample_reset=_hopper_reset,
     reward=_hopper_reward,
-    needs_kinematics=False,
     progress=_x_displacement,
     progress_name="x_displacement",
 )
@@ -249,7 +271,6 @@ SWIMMER = Task(
     global_slots=_span("qpos", 2, 5) + _span("qvel", 0, 5),
     sample_reset=_swimmer_reset,
     reward=_swimmer_reward,
-    needs_kinematics=False,
     progress=_x_displacement,
     progress_name="x_displacement",
 )
@@ -308,9 +329,9 @@ REACHER = Task(
                   ("qvel", 0), ("qvel", 1), ("tip", 0), ("tip", 1)),
     sample_reset=_reacher_reset,
     reward=_reacher_reward,
-    needs_kinematics=True,
     progress=lambda qpos_start, d: jnp.linalg.norm(_fingertip_to_target(d)),
     progress_name="final_distance",
+    data_fields=("xpos",),
 )
 
 
@@ -368,7 +389,6 @@ WALKER2D = Task(
     global_slots=_span("qpos", 1, 9) + _span("qvel_clip", 0, 9),
     sample_reset=lambda key, qpos0, qvel0: _uniform_reset(key, qpos0, qvel0, WALKER_NOISE),
     reward=_walker_reward,
-    needs_kinematics=False,
     progress=_x_displacement,
     progress_name="x_displacement",
 )
@@ -382,12 +402,6 @@ ANT_HEALTHY_REWARD = 1.0
 ANT_HEALTHY_Z = (0.2, 1.0)
 ANT_TORSO_BODY = 1
 ANT_NBODY = 14
-
-
-def cfrc_ext(d):
-    """`[nbody, 6]` external forces of native data or of `mjx.Data` (kept in its `_impl`)."""
-    impl = getattr(d, "_impl", None)
-    return d.cfrc_ext if impl is None else impl.cfrc_ext
 
 
 def _ant_contact_forces(d):
@@ -465,11 +479,172 @@ ANT = Task(
     global_slots=_span("qpos", 2, 15) + _span("qvel", 0, 14) + _span("cfrc", 6, 6 * ANT_NBODY),
     sample_reset=_ant_reset,
     reward=_ant_reward,
-    needs_kinematics=True,
     progress=_x_displacement,
     progress_name="x_displacement",
-    post_constraint=True,
+    data_fields=("xpos", "cfrc_ext"),
     carry=_ant_torso_xy,
+)
+
+# ---------------------------------------------------------------- Humanoid, HumanoidStandup
+HUMANOID_NOISE = 1e-2
+HUMANOID_FORWARD_WEIGHT = 1.25
+HUMANOID_HEALTHY_REWARD = 5.0
+HUMANOID_CTRL_COST = 0.1
+HUMANOID_CONTACT_COST = 5e-7
+HUMANOID_CONTACT_COST_MAX = 10.0
+HUMANOID_HEALTHY_Z = (1.0, 2.0)
+STANDUP_UPH_WEIGHT = 1.0
+STANDUP_CTRL_COST = 0.1
+STANDUP_IMPACT_COST = 0.5e-6
+STANDUP_IMPACT_COST_MAX = 10.0
+HUMANOID_FRAME_SKIP = 5
+HUMANOID_NBODY = 14
+HUMANOID_DATA_FIELDS = ("subtree_com", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
+
+
+def _humanoid_blocks(m, d):
+    """Every feature a Humanoid agent or the -v5 observation reads, as flat blocks."""
+    return {"qpos": d.qpos, "qvel": d.qvel, "cinert": body_field(d, "cinert").reshape(-1),
+            "cvel": d.cvel.reshape(-1), "qfrc": d.qfrc_actuator,
+            "cfrc": cfrc_ext(d).reshape(-1)}
+
+
+def _mass_centre_xy(d):
+    """Humanoid-v5's `mass_center`: the body-mass-weighted mean of `xipos`, which MuJoCo keeps as
+    the world body's `subtree_com` (x, y)."""
+    return d.subtree_com[0, :2]
+
+
+def humanoid_healthy(qpos):
+    """Humanoid-v5 `is_healthy`: 1 < torso z < 2 (open interval, as the code has it)."""
+    return (HUMANOID_HEALTHY_Z[0] < qpos[2]) & (qpos[2] < HUMANOID_HEALTHY_Z[1])
+
+
+def _humanoid_reward(xy_before, d, ctrl, dt):
+    """Humanoid-v5: 1.25 x mass-centre x velocity + 5 1[healthy] - 0.1 |a|^2
+    - min(5e-7 |cfrc_ext|^2, 10); the episode ends when unhealthy."""
+    healthy = humanoid_healthy(d.qpos)
+    x_velocity = (_mass_centre_xy(d)[0] - xy_before[0]) / dt
+    contact = jnp.minimum(HUMANOID_CONTACT_COST * jnp.sum(cfrc_ext(d) ** 2),
+                          HUMANOID_CONTACT_COST_MAX)
+    reward = (HUMANOID_FORWARD_WEIGHT * x_velocity + HUMANOID_HEALTHY_REWARD * healthy
+              - HUMANOID_CTRL_COST * jnp.sum(ctrl**2) - contact)
+    return reward, ~healthy
+
+
+def _standup_reward(qpos_before, d, ctrl, dt):
+    """HumanoidStandup-v5: torso z / timestep - 0.1 |a|^2 - min(0.5e-6 |cfrc_ext|^2, 10) + 1
+    (the physics timestep, not dt); no termination."""
+    uph = STANDUP_UPH_WEIGHT * d.qpos[2] / (dt / HUMANOID_FRAME_SKIP)
+    impact = jnp.minimum(STANDUP_IMPACT_COST * jnp.sum(cfrc_ext(d) ** 2),
+                         STANDUP_IMPACT_COST_MAX)
+    reward = uph - STANDUP_CTRL_COST * jnp.sum(ctrl**2) - impact + 1.0
+    return reward, jnp.zeros((), bool)
+
+
+def _humanoid_bodies(*bodies):
+    """A Humanoid node's body categories: `cinert` (10 per body), `cvel`, `cfrc_ext` (6)."""
+    return {"cinert": tuple(("cinert", 10 * b + j) for b in bodies for j in range(10)),
+            "cvel": tuple(("cvel", 6 * b + j) for b in bodies for j in range(6)),
+            "cfrc_ext": tuple(("cfrc", 6 * b + j) for b in bodies for j in range(6))}
+
+
+def _humanoid_node(label, index, act, *bodies):
+    """A Humanoid joint: qpos and qvel at `index` (from the end), its actuator force there too."""
+    items = {"qfrc_actuator": (("qfrc", index),), **_humanoid_bodies(*bodies)}
+    return Node(label, index, index, act, items=items)
+
+
+# mamujoco_v1's bodies: torso 1, lwaist 2, pelvis 3, right thigh, shin, foot 4-6, left 7-9,
+# right upper, lower arm 10-11, left 12-13; its joint labels and indices as it has them
+# (abdomen_y reads qpos[-17], which the XML names abdomen_z)
+_h = {n.label: n for n in (
+    _humanoid_node("abdomen_y", -17, 0, 1, 2, 3),
+    _humanoid_node("abdomen_z", -16, 1, 1, 2, 3),
+    _humanoid_node("abdomen_x", -15, 2, 3, 4, 7),
+    _humanoid_node("right_hip_x", -14, 3, 4, 5),
+    _humanoid_node("right_hip_z", -13, 4, 4, 5),
+    _humanoid_node("right_hip_y", -12, 5, 4, 5),
+    _humanoid_node("right_knee", -11, 6, 5, 6),
+    _humanoid_node("left_hip_x", -10, 7, 7, 8),
+    _humanoid_node("left_hip_z", -9, 8, 7, 8),
+    _humanoid_node("left_hip_y", -8, 9, 7, 8),
+    _humanoid_node("left_knee", -7, 10, 8, 9),
+    _humanoid_node("right_shoulder1", -6, 11, 1, 10, 11),
+    _humanoid_node("right_shoulder2", -5, 12, 1, 10, 11),
+    _humanoid_node("right_elbow", -4, 13, 11),
+    _humanoid_node("left_shoulder1", -3, 14, 1, 12, 13),
+    _humanoid_node("left_shoulder2", -2, 15, 1, 12, 13),
+    _humanoid_node("left_elbow", -1, 16, 13),
+)}
+
+HUMANOID_GRAPH = Graph(
+    edges=(("abdomen_x", "abdomen_y", "abdomen_z"),
+           ("right_hip_x", "right_hip_y", "right_hip_z"),
+           ("left_hip_x", "left_hip_y", "left_hip_z"),
+           ("left_elbow", "left_shoulder1", "left_shoulder2"),
+           ("right_elbow", "right_shoulder1", "right_shoulder2"),
+           ("left_knee", "left_hip_x", "left_hip_y", "left_hip_z"),
+           ("right_knee", "right_hip_x", "right_hip_y", "right_hip_z"),
+           ("left_shoulder1", "left_shoulder2", "abdomen_x", "abdomen_y", "abdomen_z"),
+           ("right_shoulder1", "right_shoulder2", "abdomen_x", "abdomen_y", "abdomen_z"),
+           ("abdomen_x", "abdomen_y", "abdomen_z", "left_hip_x", "left_hip_y", "left_hip_z"),
+           ("abdomen_x", "abdomen_y", "abdomen_z", "right_hip_x", "right_hip_y", "right_hip_z")),
+    global_nodes=(Node("root", None, None, items={"qpos": _span("qpos", 2, 7),
+                                                  "qvel": _span("qvel", 0, 6)}),),
+    partitions={
+        # mamujoco_v1's "9|8" (upper body, lower body), spelt shell-safe
+        "9_8": (tuple(_h[n] for n in ("abdomen_x", "abdomen_y", "abdomen_z", "right_shoulder1",
+                                      "right_shoulder2", "right_elbow", "left_shoulder1",
+                                      "left_shoulder2", "left_elbow")),
+                tuple(_h[n] for n in ("right_hip_x", "right_hip_y", "right_hip_z", "right_knee",
+                                      "left_hip_x", "left_hip_y", "left_hip_z", "left_knee"))),
+    },
+    local_categories=(("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"), ("qpos",)),
+    dedup_categories=("cinert", "cvel", "cfrc_ext"),
+)
+# the -v5 observation: qpos[2:], qvel, cinert[1:], cvel[1:], qfrc_actuator[6:], cfrc_ext[1:]
+_HUMANOID_GLOBAL = (_span("qpos", 2, 24) + _span("qvel", 0, 23)
+                    + _span("cinert", 10, 10 * HUMANOID_NBODY) + _span("cvel", 6, 6 * HUMANOID_NBODY)
+                    + _span("qfrc", 6, 23) + _span("cfrc", 6, 6 * HUMANOID_NBODY))
+_HUMANOID_BLOCKS = ("qpos", "qvel", "cinert", "cvel", "qfrc", "cfrc")
+
+
+def _humanoid_reset(key, qpos0, qvel0):
+    return _uniform_reset(key, qpos0, qvel0, HUMANOID_NOISE)
+
+
+HUMANOID = Task(
+    scenario="Humanoid",
+    xml="humanoid.xml",
+    frame_skip=HUMANOID_FRAME_SKIP,
+    episode_length=1000,
+    graph=HUMANOID_GRAPH,
+    block_names=_HUMANOID_BLOCKS,
+    blocks=_humanoid_blocks,
+    global_slots=_HUMANOID_GLOBAL,
+    sample_reset=_humanoid_reset,
+    reward=_humanoid_reward,
+    progress=_x_displacement,
+    progress_name="x_displacement",
+    data_fields=HUMANOID_DATA_FIELDS,
+    carry=_mass_centre_xy,
+)
+
+HUMANOID_STANDUP = Task(
+    scenario="HumanoidStandup",
+    xml="humanoidstandup.xml",
+    frame_skip=HUMANOID_FRAME_SKIP,
+    episode_length=1000,
+    graph=HUMANOID_GRAPH,
+    block_names=_HUMANOID_BLOCKS,
+    blocks=_humanoid_blocks,
+    global_slots=_HUMANOID_GLOBAL,
+    sample_reset=_humanoid_reset,
+    reward=_standup_reward,
+    progress=lambda qpos_start, d: d.qpos[2],
+    progress_name="torso_height",
+    data_fields=HUMANOID_DATA_FIELDS,
 )
 
 TASKS: Mapping[str, Task] = {
@@ -479,4 +654,6 @@ TASKS: Mapping[str, Task] = {
     "reacher": REACHER,
     "walker2d": WALKER2D,
     "ant": ANT,
+    "humanoid": HUMANOID,
+    "humanoidstandup": HUMANOID_STANDUP,
 }

@@ -11,7 +11,7 @@ from variant_runs import (DENSE_REWARD_TASKS, FAMILY_TASKS, MAMUJOCO_MORE, MAMUJ
 
 # the robots added for JaxMARL users (issue 30) are covered by tests/envs (contract, fidelity
 # against mamujoco_v1, adapters); every variant's training on each of them is not run here
-ENV_TESTS_ONLY = ("walker2d_", "ant_")
+ENV_TESTS_ONLY = ("walker2d_", "ant_", "humanoid_", "humanoidstandup_")
 
 
 def test_the_two_files_cover_every_mamujoco_task_and_variant():

@@ -50,7 +50,11 @@ def test_pettingzoo_api_and_seed(name):
             assert par_env.action_space(agent).shape == (env.action_sizes[i],)
     assert par_env.state_space.contains(par_env.state())
     if hasattr(env, "model"):  # MaMuJoCo: the action Box is the actuators' control range
-        np.testing.assert_array_equal(env.model.actuator_ctrlrange, [[-1.0, 1.0]] * env.model.nu)
+        for actuator, flat in enumerate(env._act_index):   # ctrl[actuator] = actions[i, j]
+            i, j = divmod(int(flat), env.action_size)
+            box = par_env.action_space(par_env.agents[i])
+            np.testing.assert_array_equal([box.low[j], box.high[j]],
+                                          env.model.actuator_ctrlrange[actuator].astype(np.float32))
 
 
 @pytest.mark.parametrize("name", ["protoss_5_vs_5", "hopper_3x1"])

@@ -99,6 +99,8 @@ def test_sizes_match_mamujoco_table():
         "ant_2x4": ((63, 63), 105, (4, 4)),
         "ant_2x4d": ((63, 63), 105, (4, 4)),
         "ant_4x2": ((42, 42, 42, 42), 105, (2, 2, 2, 2)),
+        "humanoid_9_8": ((242, 170), 348, (9, 8)),
+        "humanoidstandup_9_8": ((242, 170), 348, (9, 8)),
     }
     for name, (obs_sizes, state_size, action_sizes) in expected.items():
         env = mamujoco.make(name)
@@ -244,8 +246,11 @@ def test_aliases_and_registry():
     assert envs.make("halfcheetah").name == "halfcheetah_2x3"
     assert set(mamujoco.NAMES) == set(n for n in envs.names() if envs.family_of(n) == "envs.mamujoco")
     assert mamujoco.ALIASES == {"halfcheetah": "halfcheetah_2x3", "hopper": "hopper_3x1", "swimmer": "swimmer_2x1",
-                                "reacher": "reacher_2x1", "walker2d": "walker2d_2x3", "ant": "ant_2x4"}
-    assert all(envs.make(alias).name == name for alias, name in (("ant", "ant_2x4"), ("walker2d", "walker2d_2x3")))
+                                "reacher": "reacher_2x1", "walker2d": "walker2d_2x3", "ant": "ant_2x4",
+                                "humanoid": "humanoid_9_8", "humanoidstandup": "humanoidstandup_9_8",
+                                "humanoid_9|8": "humanoid_9_8", "humanoidstandup_9|8": "humanoidstandup_9_8"}
+    assert all(envs.make(alias).name == name for alias, name in (("ant", "ant_2x4"), ("walker2d", "walker2d_2x3"),
+                                                                 ("humanoid_9|8", "humanoid_9_8")))
 
 
 def test_physics_auto_is_native_on_cpu_and_mjx_elsewhere():

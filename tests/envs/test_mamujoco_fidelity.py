@@ -29,7 +29,10 @@ from envs.mamujoco.env import ASSETS
 from fast_compile import compile_fast
 
 SCENARIO = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "swimmer": "Swimmer",
-            "reacher": "Reacher", "walker2d": "Walker2d", "ant": "Ant"}
+            "reacher": "Reacher", "walker2d": "Walker2d", "ant": "Ant", "humanoid": "Humanoid",
+            "humanoidstandup": "HumanoidStandup"}
+# our shell-safe spellings of mamujoco_v1's partition names
+PARTITION = {"9_8": "9|8"}
 STEPS = 150
 RESET_SAMPLES = 400
 # one-step agreement from the reference's own state (float32 MJX vs float64 MuJoCo); measured
@@ -49,8 +52,9 @@ ONE_STEP_TASKS = tuple(n for n in mamujoco.NAMES
 
 
 def reference(name, agent_obsk=1):
-    robot, partition = name.rsplit("_", 1)
-    return mamujoco_v1.parallel_env(SCENARIO[robot], partition, agent_obsk=agent_obsk)
+    robot, partition = name.split("_", 1)
+    return mamujoco_v1.parallel_env(SCENARIO[robot], PARTITION.get(partition, partition),
+                                    agent_obsk=agent_obsk)
 
 
 def stack_actions(ma, env, acts):
@@ -74,8 +78,10 @@ def native_trajectory(name, steps=STEPS, seed=0):
     shared = {other: reference(other) for other in SHARED.get(name, ())}
     rec.update({f"obs_{other}": [] for other in shared})
     for t in range(steps):
-        # float32-representable actions: our envs take float32 actions
-        acts = {a: rng.uniform(-1, 1, ma.action_space(a).shape).astype(np.float32).astype(np.float64)
+        # float32-representable actions inside the action space (our envs take float32 actions
+        # and clip them to it; Gymnasium's control cost charges them unclipped)
+        acts = {a: rng.uniform(ma.action_space(a).low, ma.action_space(a).high,
+                               ma.action_space(a).shape).astype(np.float32).astype(np.float64)
                 for a in ma.possible_agents}
         rec["qpos"].append(sa.data.qpos.copy())
         rec["qvel"].append(sa.data.qvel.copy())
@@ -111,19 +117,27 @@ def native_trajectory(name, steps=STEPS, seed=0):
 # p99 0.15 on agent 0's observation). MJX's own departure, at the feet's frictional contacts
 # (pyramidal cone; frictionless or elliptic-cone contacts agree): benchmarks/ant_mjx_diagnosis.py,
 # docs/envs.md. Native Ant matches bit for bit.
-MJX_KNOWN_FAILURES = {"ant_2x4": "Ant MJX one step: obs p99 0.15 off mamujoco_v1 (MJX's pyramidal-cone contacts)"}
+# The Humanoids' XML asks for the PGS solver, which MJX lacks: on MJX they use Newton
+# (envs.mamujoco.env.mjx_solvable), and their one step misses too (benchmarks/mjx_fidelity.py,
+# 2026-12-22: humanoid agent 1 obs p99 3.2e-4, reward max 1.1e-4; standup agent 0 p99 5.9e-4).
+MJX_KNOWN_FAILURES = {
+    "ant_2x4": "Ant MJX one step: obs p99 0.15 off mamujoco_v1 (MJX's pyramidal-cone contacts)",
+    "humanoid_9_8": "Humanoid MJX one step: obs p99 3.2e-4 off mamujoco_v1 (Newton, not the XML's PGS)",
+    "humanoidstandup_9_8": "HumanoidStandup MJX one step: obs p99 5.9e-4 off mamujoco_v1 (Newton, not PGS)",
+}
 
 
-# The MJX one steps of the known failures (Ant's MJX compile is the longest here, ~2 min on 2 cores)
+# The MJX one steps of the known failures (Ant's and the Humanoids' MJX compiles are the longest
+# here, ~2-2.5 min each on 2 cores)
 # run in `make test-long` (.ci/run runs it after make test), the rest in make test
 MJX_ONE_STEP_PARAMS = [pytest.param(n, marks=pytest.mark.long) if n in MJX_KNOWN_FAILURES else n
                        for n in ONE_STEP_TASKS]
 
 
-@pytest.fixture(scope="module", params=MJX_ONE_STEP_PARAMS)
-def one_step(request):
-    """Our faithful env's one step from each reference state, beside the reference."""
-    env, rec = native_trajectory(request.param)
+def mjx_one_step(name):
+    """`(env, rec, out)`: our faithful env's one step from each reference state of `name`
+    (`out`: the stepped EnvStates), beside the reference's trajectory `rec`."""
+    env, rec = native_trajectory(name)
 
     def step_from(qpos, qvel, warm, act, before):
         state = env.reset_to(jax.random.PRNGKey(0), qpos, qvel)
@@ -135,7 +149,13 @@ def one_step(request):
     args = [jnp.asarray(np.array(rec[k]), jnp.float32)
             for k in ("qpos", "qvel", "warm", "act", "before")]
     out = jax.device_get(compile_fast(jax.vmap(step_from), *args)(*args))
-    return request.param, env, rec, out
+    return env, rec, out
+
+
+@pytest.fixture(scope="module", params=MJX_ONE_STEP_PARAMS)
+def one_step(request):
+    """Our faithful env's one step from each reference state, beside the reference."""
+    return (request.param,) + mjx_one_step(request.param)
 
 
 def assert_close(err, what):
@@ -166,11 +186,11 @@ def test_one_step_matches_mamujoco(one_step, request):
     assert not out.truncated.any() and not out.metrics["nan_reset"].any()
 
 
-@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
-def native_run(request):
-    """Our native env run free from the reference's first state under the reference's actions;
-    where the reference reset (a hopper fall), our state is set to the reference's new state."""
-    name = request.param
+def native_free_run(name):
+    """`(env, rec, ref_rows, restart, out)`: our native env run free from the reference's first
+    state under the reference's actions; where the reference reset (a hopper fall), our state is
+    set to the reference's new state. `out`: `(obs, global state, reward, terminated, rows)`
+    per step."""
     _, rec = native_trajectory(name)
     env = mamujoco.make(name, physics="native")
     ref_rows = env.native.rows_of_f64(rec["qpos"], rec["qvel"], rec["warm"])
@@ -191,7 +211,13 @@ def native_run(request):
 
     args = (jnp.asarray(ref_rows), f32("qpos"), f32("qvel"), f32("act"), jnp.asarray(restart))
     out = jax.device_get(compile_fast(run, *args)(*args))
-    return name, env, rec, ref_rows, restart, out
+    return env, rec, ref_rows, restart, out
+
+
+@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
+def native_run(request):
+    """`native_free_run` of each task."""
+    return (request.param,) + native_free_run(request.param)
 
 
 def test_native_runs_free_on_mamujocos_trajectory(native_run):
@@ -211,7 +237,7 @@ def test_native_runs_free_on_mamujocos_trajectory(native_run):
 
 
 # the robots whose -v5 task ends an episode when the robot is unhealthy
-TERMINATING = ("hopper", "walker2d", "ant")
+TERMINATING = ("hopper_", "walker2d_", "ant_", "humanoid_")
 
 
 def test_only_unhealthy_robots_terminate_and_their_falls_are_exercised(one_step):
@@ -263,6 +289,8 @@ def check_shared_partitions(name, env, rec, gstate, mjx):
 
 def test_shared_partitions_observe_the_mjx_stepped_state(one_step, request):
     name, env, rec, out = one_step
+    if name not in SHARED:
+        return
     expect_known_mjx_failure(name, request)
     check_shared_partitions(name, env, rec, out.final_global_state, mjx=True)
 
@@ -296,7 +324,7 @@ def test_reset_observations_match_for_every_k(name):
 
 
 @pytest.mark.parametrize("name", ["halfcheetah_2x3", "hopper_3x1", "swimmer_2x1", "reacher_2x1",
-                                  "walker2d_2x3", "ant_2x4"])
+                                  "walker2d_2x3", "ant_2x4", "humanoid_9_8", "humanoidstandup_9_8"])
 def test_reset_noise_matches_gymnasium(name):
     ma = reference(name)
     sa = ma.single_agent_env.unwrapped

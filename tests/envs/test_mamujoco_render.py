@@ -10,7 +10,7 @@ import envs
 from envs.mamujoco import render
 
 TASKS = ("halfcheetah_2x3", "hopper_3x1", "swimmer_2x1", "reacher_2x1", "walker2d_2x3",
-         "ant_2x4")
+         "ant_2x4", "humanoid_9_8", "humanoidstandup_9_8")
 W, H, STEPS = 64, 48, 40
 
 
