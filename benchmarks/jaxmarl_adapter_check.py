@@ -10,15 +10,17 @@ project's. Three checks, each printed as one row:
   mappo   `make_train` of JaxMARL's `baselines/MAPPO/mappo_rnn_smax.py` (MAPPO, GRU actor and
           centralised GRU critic on `obs['world_state']`, action masks) on protoss_5_vs_5.
   ippo    `make_train` of `baselines/IPPO/ippo_ff_mabrax.py` (IPPO, feed-forward Gaussian
-          policy) on halfcheetah_2x3.
+          policy) on halfcheetah_2x3, or on each task of IPPO_TASKS (e.g. the MABrax names
+          ant_4x2, walker2d_2x3, humanoid_9_8).
 The baseline scripts are loaded unmodified from BASELINES (a JaxMARL checkout's `baselines/`
 folder; they are not part of this project or of the jaxmarl wheel) with their YAML configs; only
 two module-level names are pointed at our env (`HeuristicEnemySMAX`/`map_name_to_scenario` in the
 MAPPO script, `jaxmarl.make` in the IPPO script), and `wandb`, `hydra`, `omegaconf` are replaced by
 stubs (they are used only for logging and the command-line entry point; the `wandb.log` stub
-records the metrics printed below). Options (KEY=value): BASELINES, UPDATES (3), MAPPO_ENVS (16),
-MAPPO_STEPS (64), IPPO_ENVS (16), IPPO_STEPS (100), IPPO_EPISODE (100: halfcheetah episode length,
-so that episodes end within a few updates; 1000 is the task's default), SEED (0).
+records the metrics printed below). Options (KEY=value): BASELINES, CHECKS (api,mappo,ippo),
+UPDATES (3), MAPPO_ENVS (16), MAPPO_STEPS (64), IPPO_TASKS (halfcheetah_2x3), IPPO_ENVS (16),
+IPPO_STEPS (100), IPPO_EPISODE (100: the episode length, so that episodes end within a few
+updates; 1000 is the tasks' default), SEED (0).
 Timing as benchmarks in the jaxmarl_train_speed method: trace+compile (AOT) apart from the run.
 """
 from __future__ import annotations
@@ -132,10 +134,9 @@ def check_api(name: str, num_envs: int = 8, steps: int = 20, seed: int = 0):
     return steps * num_envs, int(done.sum())
 
 
-def run_baseline(which: str, opts):
-    """Compile and run a baseline's `make_train` on our task: a result dict."""
+def run_baseline(which: str, opts, name: str):
+    """Compile and run a baseline's `make_train` on our task `name`: a result dict."""
     module, cfg = load_baseline(opts["BASELINES"], which)
-    name = TASKS[which]
     if which == "mappo":
         module.map_name_to_scenario = lambda map_name: map_name
         module.HeuristicEnemySMAX = lambda scenario, **smax_kwargs: envs.adapters.jaxmarl(scenario)
@@ -182,14 +183,18 @@ def fmt(xs):
 
 
 def parse_args(argv):
-    opts = {"BASELINES": os.environ.get("JAXMARL_BASELINES", ""), "UPDATES": 3,
-            "MAPPO_ENVS": 16, "MAPPO_STEPS": 64, "IPPO_ENVS": 16, "IPPO_STEPS": 100,
-            "IPPO_EPISODE": 100, "SEED": 0}
+    opts = {"BASELINES": os.environ.get("JAXMARL_BASELINES", ""), "CHECKS": "api,mappo,ippo",
+            "UPDATES": 3, "MAPPO_ENVS": 16, "MAPPO_STEPS": 64, "IPPO_TASKS": TASKS["ippo"],
+            "IPPO_ENVS": 16, "IPPO_STEPS": 100, "IPPO_EPISODE": 100, "SEED": 0}
+    text = ("BASELINES", "CHECKS", "IPPO_TASKS")
     for arg in argv:
         key, _, value = arg.partition("=")
         if key not in opts:
             raise SystemExit(f"unknown option {key!r}; valid: {', '.join(opts)}")
-        opts[key] = value if key == "BASELINES" else int(value)
+        opts[key] = value if key in text else int(value)
+    unknown = set(opts["CHECKS"].split(",")) - {"api", "mappo", "ippo"}
+    if unknown:
+        raise SystemExit(f"CHECKS: unknown {', '.join(sorted(unknown))}; choose from api, mappo, ippo")
     return opts
 
 
@@ -201,17 +206,22 @@ def main(argv):
           f"jax {jax.__version__} ({jax.default_backend()}), jaxmarl {jaxmarl.__version__}")
     print(f"{'check':<8}{'task':<18}{'envs x steps x updates':>24}{'compile s':>11}{'run s':>8}"
           f"{'env steps/s':>13}  result")
-    for name in TASKS.values():
-        steps, episodes = check_api(name)
-        print(f"{'api':<8}{name:<18}{'8x20x1':>24}{'-':>11}{'-':>8}{'-':>13}  ok: "
-              f"{steps} env steps, {episodes} episodes ended, LogWrapper agrees", flush=True)
-    if not opts["BASELINES"]:
+    checks = opts["CHECKS"].split(",")
+    if "api" in checks:
+        for name in TASKS.values():
+            steps, episodes = check_api(name)
+            print(f"{'api':<8}{name:<18}{'8x20x1':>24}{'-':>11}{'-':>8}{'-':>13}  ok: "
+                  f"{steps} env steps, {episodes} episodes ended, LogWrapper agrees", flush=True)
+    trains = [(w, n) for w in ("mappo", "ippo") if w in checks
+              for n in (opts["IPPO_TASKS"].split(",") if w == "ippo" else [TASKS[w]])]
+    if trains and not opts["BASELINES"]:
         print("mappo/ippo: SKIPPED (set BASELINES=<JaxMARL checkout>/baselines or "
               "JAXMARL_BASELINES)")
         return
-    install_stubs()
-    for which in ("mappo", "ippo"):
-        r = run_baseline(which, opts)
+    if trains:
+        install_stubs()
+    for which, name in trains:
+        r = run_baseline(which, opts, name)
         print(f"{which:<8}{r['name']:<18}{r['size']:>24}{r['compile_s']:>11.1f}{r['run_s']:>8.1f}"
               f"{r['speed']:>13,.0f}  ok: {r['detail']}", flush=True)
 
