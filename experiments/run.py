@@ -115,6 +115,11 @@ EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
                (IMAP, ("imap_delta_paper", IMAP[1] + ("LOCAL_DELTA=paper",)),
                 ("imap_per_agent", IMAP[1] + ("ADV_NORM=per_agent",)), IMAP_GA),
                "Q4: IMAP's local streams (exact / paper delta, per-agent normalisation) vs IMAP-GA"),
+    # issue 30's learnability check of the robots added for JaxMARL users (not in the paper)
+    Experiment("robots", ("walker2d_2x3", "ant_4x2", "humanoid_9_8", "humanoidstandup_9_8"),
+               (("dense_mappo", ("ALGO=dense_mappo",)), IMAP, SPARSE_MAPPO),
+               "The robots added for JaxMARL users: dense MAPPO above a random policy, IMAP vs "
+               "SparseMAPPO on sparse rewards (not a paper table)"),
     Experiment("sparse_fall", ("halfcheetah_2x3",),
                (SPARSE_MAPPO, ("sparse_mappo_stagger", SPARSE_MAPPO[1] + ("STAGGER=true",)),
                 ("sparse_mappo_adv_norm_none", SPARSE_MAPPO[1] + ("ADV_NORM=none",)),
