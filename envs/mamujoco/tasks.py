@@ -614,38 +614,20 @@ def _humanoid_reset(key, qpos0, qvel0):
     return _uniform_reset(key, qpos0, qvel0, HUMANOID_NOISE)
 
 
-HUMANOID = Task(
-    scenario="Humanoid",
-    xml="humanoid.xml",
-    frame_skip=HUMANOID_FRAME_SKIP,
-    episode_length=1000,
-    graph=HUMANOID_GRAPH,
-    block_names=_HUMANOID_BLOCKS,
-    blocks=_humanoid_blocks,
-    global_slots=_HUMANOID_GLOBAL,
-    sample_reset=_humanoid_reset,
-    reward=_humanoid_reward,
-    progress=_x_displacement,
-    progress_name="x_displacement",
-    data_fields=HUMANOID_DATA_FIELDS,
-    carry=_mass_centre_xy,
-)
+def _humanoid_task(scenario, xml, reward, progress, progress_name, carry=None) -> Task:
+    """Humanoid and HumanoidStandup: one model layout, graph and observation; their own XML
+    (the standing or the lying start), reward and episode feature."""
+    return Task(scenario=scenario, xml=xml, frame_skip=HUMANOID_FRAME_SKIP, episode_length=1000,
+                graph=HUMANOID_GRAPH, block_names=_HUMANOID_BLOCKS, blocks=_humanoid_blocks,
+                global_slots=_HUMANOID_GLOBAL, sample_reset=_humanoid_reset, reward=reward,
+                progress=progress, progress_name=progress_name,
+                data_fields=HUMANOID_DATA_FIELDS, carry=carry)
 
-HUMANOID_STANDUP = Task(
-    scenario="HumanoidStandup",
-    xml="humanoidstandup.xml",
-    frame_skip=HUMANOID_FRAME_SKIP,
-    episode_length=1000,
-    graph=HUMANOID_GRAPH,
-    block_names=_HUMANOID_BLOCKS,
-    blocks=_humanoid_blocks,
-    global_slots=_HUMANOID_GLOBAL,
-    sample_reset=_humanoid_reset,
-    reward=_standup_reward,
-    progress=lambda qpos_start, d: d.qpos[2],
-    progress_name="torso_height",
-    data_fields=HUMANOID_DATA_FIELDS,
-)
+
+HUMANOID = _humanoid_task("Humanoid", "humanoid.xml", _humanoid_reward, _x_displacement,
+                          "x_displacement", carry=_mass_centre_xy)
+HUMANOID_STANDUP = _humanoid_task("HumanoidStandup", "humanoidstandup.xml", _standup_reward,
+                                  lambda qpos_start, d: d.qpos[2], "torso_height")
 
 TASKS: Mapping[str, Task] = {
     "halfcheetah": HALFCHEETAH,
