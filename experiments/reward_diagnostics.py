@@ -22,6 +22,12 @@ Writes `runs/reward_diagnostics_<time>/diagnostics.jsonl` (one line per seed and
 
 With `RUN=` the same diagnostics are computed, one line per seed, at every checkpoint a finished
 or running run folder keeps (`CKPT_KEEP`, default the last 3), from its saved TrainState.
+
+    .venv/bin/python experiments/reward_diagnostics.py RUN=<run a> POLICY_FROM=<run b>
+
+scores run a's reward model (and critic) on rollouts that run b's newest actors collect (seed i
+of b drives seed i of a; same env, seed count and actor shapes): two reward models compared on
+one set of behaviours, e.g. SL-MAPPO's hopping gait against an IMAP run that stands still.
 """
 from __future__ import annotations
 
@@ -64,9 +70,12 @@ def _corr(x, y, mask):
 
 
 def make_diagnose(trainer: Trainer):
-    def diagnose(state):
-        """One seed's state -> dict of scalars / `[N]` per-agent arrays."""
-        _, _, traj, _ = trainer.collect_from(state.params.actor, state.rollout, state.key)
+    def diagnose(state, behaviour=None):
+        """One seed's state -> dict of scalars / `[N]` per-agent arrays. `behaviour`: another
+        run's TrainState (same env and actor shapes) whose actor collects the rollout that this
+        state's reward model and critic are scored on; None: this state's own actor."""
+        collector = state if behaviour is None else behaviour
+        _, _, traj, _ = trainer.collect_from(collector.params.actor, collector.rollout, collector.key)
         rewards = trainer.source.rewards(state.rm_state, traj)
         r_env, valid = dense_step_reward(traj)
         adv = trainer.advantages(state.params.critic, state.value_norm, traj, rewards)
@@ -88,27 +97,51 @@ def make_diagnose(trainer: Trainer):
     return jax.jit(jax.vmap(diagnose))
 
 
-def diagnose_run(run_dir: Path) -> None:
-    """The diagnostics at each checkpoint `run_dir` keeps, one JSON line per seed (printed)."""
+def behaviour_of(policy_from: Path, config, state):
+    """The newest TrainState of run folder `policy_from`, checked to drive `state`'s trainer:
+    same env, seed count and actor parameter shapes (else a one-line ValueError)."""
+    other_config, _, other, _ = load_checkpoint(policy_from)
+    if (other_config.env, other_config.seeds) != (config.env, config.seeds):
+        raise ValueError(f"POLICY_FROM={policy_from} ran ENV={other_config.env} SEEDS={other_config.seeds}; "
+                         f"the scored run has ENV={config.env} SEEDS={config.seeds}")
+    shapes = lambda tree: jax.tree_util.tree_map(lambda x: x.shape, tree)  # noqa: E731
+    if shapes((other.params.actor, other.rollout)) != shapes((state.params.actor, state.rollout)):
+        raise ValueError(f"POLICY_FROM={policy_from}: its actor or rollout shapes differ from the scored run's")
+    return other
+
+
+def diagnose_run(run_dir: Path, policy_from: Path = None) -> None:
+    """The diagnostics at each checkpoint `run_dir` keeps, one JSON line per seed (printed). With
+    `policy_from`, every checkpoint is scored on rollouts of that run's newest actors instead."""
     config = config_of(run_dir)
     diagnose = make_diagnose(Trainer(config))
     ckpt = Checkpointer(run_dir / CKPT_DIR)
     steps = ckpt.steps()
     ckpt.close()
+    behaviour = None
     for step in steps:
         _, _, state, iteration = load_checkpoint(run_dir, step)
-        d = jax.device_get(diagnose(state))
+        if policy_from is not None and behaviour is None:
+            behaviour = behaviour_of(policy_from, config, state)
+        d = jax.device_get(diagnose(state, behaviour))
         for s in range(config.seeds):
             row = {"run": run_dir.name, "iteration": int(iteration), "seed": s,
+                   **({} if policy_from is None else {"policy_from": Path(policy_from).name}),
                    **{k: np.asarray(v[s]).round(4).tolist() for k, v in d.items()}}
             print(json.dumps(row), flush=True)
 
 
 def main(argv):
-    own, overrides = split_keys(argv, ("diag_every", "run"))
+    own, overrides = split_keys(argv, ("diag_every", "run", "policy_from"))
     if "run" in own:
-        diagnose_run(Path(own["run"]))
+        policy_from = Path(own["policy_from"]) if "policy_from" in own else None
+        try:
+            diagnose_run(Path(own["run"]), policy_from)
+        except ValueError as error:
+            sys.exit(f"reward_diagnostics: {error}")
         return
+    if "policy_from" in own:
+        sys.exit("reward_diagnostics: POLICY_FROM= goes with RUN=")
     cfg = parse_overrides(list(REDUCED_BUDGET) + ["ALGO=imap"] + overrides)
     every = int(own["diag_every"]) if "diag_every" in own else cfg.chunk_iters
     out = Path("runs") / f"reward_diagnostics_{time.strftime('%Y%m%d_%H%M%S', time.gmtime())}"

@@ -53,3 +53,10 @@ def test_reward_diagnostics_of_a_run_folders_checkpoints(tmp_path, capsys):
     for r in rows:
         assert -1.0 <= r["corr_R_env"] <= 1.0 and len(r["corr_A_Atot"]) == len(r["w"]) == 2
         assert all(-1.0 <= c <= 1.0 for c in r["corr_A_Atot"]) and r["adv/prop42_gap"] < 1e-4
+    # POLICY_FROM: the folder's own newest actors drive every checkpoint's rollout, so the newest
+    # checkpoint's rows equal the plain ones and the older checkpoint's differ from its own
+    main([f"RUN={tmp_path / 'toy'}", f"POLICY_FROM={tmp_path / 'toy'}"])
+    crossed = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [r.pop("policy_from") for r in crossed] == ["toy"] * 4
+    assert [r for r in crossed if r["iteration"] == 4] == [r for r in rows if r["iteration"] == 4]
+    assert all(c["corr_R_env"] != r["corr_R_env"] for c, r in zip(crossed, rows) if r["iteration"] == 2)
