@@ -15,13 +15,23 @@ with the paper's numbers, `curves.png`, `boxes.png`, `marl_eval.json`, as `exper
   DEST's top-level `date` (sorted) and `machine` list the distinct values of its runs;
 - paths are not carried over: a run directory is written relative to its file's OUT
   (`<OUT>/combat_cpu/runs/...`) and `OUT=` in a command becomes `OUT=<out>`.
+
+    python -m experiments.merge --shared-entries DEST SRC [SRC ...]
+
+also takes SRC files of *another* experiment (same budget), but only their (task, entry) runs
+that DEST's experiment defines the same way: an entry of the same name with the same Config
+overrides in both experiments (`experiments.run.EXPERIMENTS`), on a task DEST's experiment lists.
+So the entries a question's experiment shares with a table (e.g. `pref_gamma`'s `imap` is
+`mamujoco`'s `imap`) join the table without being trained twice; every other run of such a file
+is left out, and each file's taken and left entries are printed. Each run keeps its own
+`command`, which names the experiment that trained it.
 """
 from __future__ import annotations
 
 import re
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 OUT_MARK = "<OUT>"
 PROVENANCE = ("date", "machine", "command")   # per-run copies of their file's top-level fields
@@ -82,20 +92,57 @@ def _distinct(values) -> str:
     return "; ".join(dict.fromkeys(str(v) for v in values if v))
 
 
-def merge(dest: Optional[Dict], dest_path: Path, sources: Sequence[Path]) -> Dict:
-    """`-> the merged results dict` (pure: reads the SRC files, writes nothing)."""
+def experiment_of(results: Dict):
+    """The `experiments.run.Experiment` a results file was written by (its `experiment` field
+    starts with the name), or None for a name `experiments.run` does not define."""
+    from experiments.run import EXPERIMENTS
+
+    words = str(results.get("experiment", "")).split()
+    return EXPERIMENTS.get(words[0]) if words else None
+
+
+def shared_runs(results: Dict, path: Path, into: Dict) -> Tuple[List[Dict], List[str], List[str]]:
+    """The runs of `results` (another experiment's file) that `into`'s experiment defines the same
+    way: `-> (runs, taken entry names, left entry names)`; MergeError when either experiment is
+    unknown or no run is shared."""
+    mine, theirs = experiment_of(results), experiment_of(into)
+    if mine is None or theirs is None:
+        raise MergeError(f"{path}: experiment {results.get('experiment')!r} or {into.get('experiment')!r} "
+                         "is not one experiments.run defines; --shared-entries needs both")
+    own, target = dict(mine.entries), dict(theirs.entries)
+    shared = {name for name in own if name in target and tuple(own[name]) == tuple(target[name])}
+    runs = [r for r in results["runs"] if r["algo"] in shared and r["env"] in theirs.tasks]
+    taken = sorted({f"{r['env']}/{r['algo']}" for r in runs})
+    left = sorted({f"{r['env']}/{r['algo']}" for r in results["runs"]} - set(taken))
+    if not runs:
+        raise MergeError(f"{path}: no (task, entry) of experiment {mine.name!r} is one of {theirs.name!r}'s "
+                         "(same entry name, same Config overrides, one of its tasks)")
+    return runs, taken, left
+
+
+def merge(dest: Optional[Dict], dest_path: Path, sources: Sequence[Path], shared_entries: bool = False,
+          log=None) -> Dict:
+    """`-> the merged results dict` (pure: reads the SRC files, writes nothing). With
+    `shared_entries`, a SRC of another experiment gives only the runs `shared_runs` keeps (each
+    file's taken and left entries go to `log(line)`)."""
     parts = [(Path(p), _load(p)) for p in sources]
     if not parts:
         raise MergeError("no SRC results.json given")
     base = dest if dest is not None else parts[0][1]
-    for path, results in parts:
-        if results.get("experiment") != base.get("experiment"):
-            raise MergeError(f"{path}: experiment {results.get('experiment')!r}, not {base.get('experiment')!r}")
+    for i, (path, results) in enumerate(parts):
         mine, theirs = results.get("budget", {}), base.get("budget", {})
         for key in MATCH:
             if mine.get(key) != theirs.get(key):
                 raise MergeError(f"{path}: budget {key} = {mine.get(key)!r}, not {theirs.get(key)!r} "
                                  "(only runs of one budget go in one table)")
+        if results.get("experiment") != base.get("experiment"):
+            if not shared_entries:
+                raise MergeError(f"{path}: experiment {results.get('experiment')!r}, not {base.get('experiment')!r} "
+                                 "(--shared-entries takes the entries two experiments share)")
+            runs, taken, left = shared_runs(results, path, base)
+            parts[i] = (path, dict(results, runs=runs))
+            if log is not None:
+                log(f"{path}: took {', '.join(taken)}" + (f"; left {', '.join(left)}" if left else ""))
     from experiments.run import replace_entries
 
     runs = _with_provenance(dest["runs"], dest, dest_path) if dest is not None else []
@@ -118,6 +165,8 @@ def _results_file(arg: str) -> Path:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    shared = "--shared-entries" in argv
+    argv = [a for a in argv if a != "--shared-entries"]
     if len(argv) < 2 or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv[:1] in (["-h"], ["--help"]) else 2
@@ -125,7 +174,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     dest_path, sources = _results_file(argv[0]), [_results_file(p) for p in argv[1:]]
     try:
         dest = _load(dest_path) if dest_path.exists() else None
-        merged = merge(dest, dest_path, sources)
+        merged = merge(dest, dest_path, sources, shared_entries=shared, log=print)
     except MergeError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

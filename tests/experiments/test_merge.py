@@ -88,3 +88,40 @@ def test_code_version_names_this_checkout():
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
                           text=True, check=True).stdout.strip()
     assert run.code_version() in (head, head + "+dirty")
+
+
+def test_shared_entries_join_a_table_from_another_experiment(tmp_path, capsys):
+    """--shared-entries: a question's file gives the table the entries both experiments define
+    alike (pref_gamma's imap is mamujoco's imap); its own variants stay out; without the flag, or
+    with nothing shared, nothing is written."""
+    def results(out, experiment, algos, finals):
+        folder = out / f"{experiment}_cpu"
+        folder.mkdir(parents=True)
+        runs = [{"env": env, "algo": algo, "seed": s, "final": finals[algo] + s, "steps": [1, 2],
+                 "curve": [0.0, finals[algo] + s], "code": "abc1234"}
+                for env in ("hopper_3x1", "walker2d_2x3") for algo in algos for s in range(2)]
+        path = folder / "results.json"
+        path.write_text(json.dumps({"experiment": f"{experiment} (x)", "budget": dict(OPTS, overrides=[]),
+                                    "machine": "CPU x1", "date": "d", "runs": runs,
+                                    "command": f"python -m experiments.run {experiment} OUT={out}"}))
+        return path
+
+    table = results(tmp_path / "a", "mamujoco", ("sl_mappo",), {"sl_mappo": 5.0})
+    question = results(tmp_path / "b", "pref_gamma", ("imap", "imap_pref_gamma1"), {"imap": 1.0, "imap_pref_gamma1": 2.0})
+    robots = results(tmp_path / "c", "robots", ("dense_mappo",), {"dense_mappo": 3.0})
+    dest = tmp_path / "table" / "results.json"
+    assert merge.main([str(dest), str(table)]) == 0
+    assert merge.main([str(dest), str(question)]) == 2                          # another experiment
+    assert "--shared-entries" in capsys.readouterr().err
+    assert merge.main(["--shared-entries", str(dest), str(robots)]) == 2        # dense_mappo: not mamujoco's
+    assert "no (task, entry)" in capsys.readouterr().err
+    assert merge.main(["--shared-entries", str(dest), str(question)]) == 0
+    out = capsys.readouterr().out
+    assert "took hopper_3x1/imap; left" in out and "hopper_3x1/imap_pref_gamma1" in out
+    merged = json.loads(dest.read_text())
+    pairs = sorted({(r["env"], r["algo"]) for r in merged["runs"]})
+    # walker2d is not a mamujoco task: only the table's own walker2d rows (from its own file) stay
+    assert pairs == [("hopper_3x1", "imap"), ("hopper_3x1", "sl_mappo"), ("walker2d_2x3", "sl_mappo")]
+    imap = [r for r in merged["runs"] if r["algo"] == "imap"]
+    assert [r["final"] for r in imap] == [1.0, 2.0] and all("run pref_gamma" in r["command"] for r in imap)
+    assert merged["experiment"] == "mamujoco (x)"
