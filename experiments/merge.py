@@ -109,8 +109,8 @@ def shared_runs(results: Dict, path: Path, into: Dict) -> Tuple[List[Dict], List
     if mine is None or theirs is None:
         raise MergeError(f"{path}: experiment {results.get('experiment')!r} or {into.get('experiment')!r} "
                          "is not one experiments.run defines; --shared-entries needs both")
-    own, target = dict(mine.entries), dict(theirs.entries)
-    shared = {name for name in own if name in target and tuple(own[name]) == tuple(target[name])}
+    target = dict(theirs.entries)
+    shared = {name for name, overrides in mine.entries if target.get(name) == overrides}
     runs = [r for r in results["runs"] if r["algo"] in shared and r["env"] in theirs.tasks]
     taken = sorted({f"{r['env']}/{r['algo']}" for r in runs})
     left = sorted({f"{r['env']}/{r['algo']}" for r in results["runs"]} - set(taken))
