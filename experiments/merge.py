@@ -95,10 +95,9 @@ def _distinct(values) -> str:
 def experiment_of(results: Dict):
     """The `experiments.run.Experiment` a results file was written by (its `experiment` field
     starts with the name), or None for a name `experiments.run` does not define."""
-    from experiments.run import EXPERIMENTS
+    from experiments.run import experiment_named
 
-    words = str(results.get("experiment", "")).split()
-    return EXPERIMENTS.get(words[0]) if words else None
+    return experiment_named(results.get("experiment", ""))
 
 
 def shared_runs(results: Dict, path: Path, into: Dict) -> Tuple[List[Dict], List[str], List[str]]:

@@ -84,6 +84,11 @@ class Experiment:
     entries: Tuple[Entry, ...]
     description: str
 
+    @property
+    def label(self) -> str:
+        """The results file's `experiment` field: `"<name> (<description>)"` (`experiment_named` reads it)."""
+        return f"{self.name} ({self.description})"
+
 
 EXPERIMENTS: Dict[str, Experiment] = {e.name: e for e in (
     Experiment("mamujoco", MAMUJOCO_TASKS, BASELINES + (IMAP, IMAP_GA),
@@ -153,6 +158,13 @@ EXPERIMENT_KEYS = ("budget", "envs", "algos", "seeds", "eval_episodes", "out", "
 SEED_GROUP_KEY = "seed_group"   # in a row trained by a seed-group cell: the group's size
 CELL_FILE = "cell.json"   # in a run directory: the finished cell's results rows (and its budget)
 CELL_LOCK = "cell.lock"   # held while a process trains the cell
+
+
+def experiment_named(label: str) -> Optional[Experiment]:
+    """The Experiment whose `label` a results file's `experiment` field holds (its first word is
+    the name), or None for a name this module does not define."""
+    words = str(label).split()
+    return EXPERIMENTS.get(words[0]) if words else None
 
 
 def family_of(task: str) -> str:
@@ -430,7 +442,7 @@ def code_version() -> str:
 
 
 def write_results(path: Path, experiment: Experiment, opts, command: str, runs) -> None:
-    results = {"experiment": f"{experiment.name} ({experiment.description})",
+    results = {"experiment": experiment.label,
                "budget": {"name": opts["budget"], "seeds": opts["seeds"],
                           "eval_episodes": opts["eval_episodes"], "overrides": opts["overrides"]},
                "machine": machine(), "command": command,

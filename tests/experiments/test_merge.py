@@ -125,3 +125,12 @@ def test_shared_entries_join_a_table_from_another_experiment(tmp_path, capsys):
     imap = [r for r in merged["runs"] if r["algo"] == "imap"]
     assert [r["final"] for r in imap] == [1.0, 2.0] and all("run pref_gamma" in r["command"] for r in imap)
     assert merged["experiment"] == "mamujoco (x)"
+
+
+def test_results_label_names_its_experiment_back():
+    """run writes `experiment.label` into results.json; merge reads the experiment back from it
+    (every experiment, and a file from a name run does not define)."""
+    for experiment in run.EXPERIMENTS.values():
+        assert merge.experiment_of({"experiment": experiment.label}) is experiment
+    assert merge.experiment_of({"experiment": "baselines_smoke"}) is None
+    assert merge.experiment_of({}) is None
