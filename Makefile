@@ -33,7 +33,7 @@ test: $(STAMP)
 test-long: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile -m long tests
 
-# the real local-Ray test of experiments.run CLUSTER=ray (starts and stops its own Ray head)
+# the real local-Ray test of experiments.run CLUSTER=ray (starts and stops its own Ray head); .ci/run runs it
 test-ray: $(STAMP)
 	$(PY) -m pytest -q -m ray_cluster tests/experiments/test_ray_fanout.py
 

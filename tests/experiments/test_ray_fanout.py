@@ -81,7 +81,7 @@ def ray_head():
     Ray's adjustable start-up timeouts are raised for a loaded machine."""
     pytest.importorskip("ray")
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_agent_register_timeout_ms="600000",
-               RAY_worker_register_timeout_seconds="600")
+               RAY_worker_register_timeout_seconds="600", RAY_worker_niceness="0")
     env.pop("RAY_ADDRESS", None)
     head, logs, temps = None, [], []
     try:
