@@ -1,6 +1,6 @@
 """marl-eval's own pipeline, unmodified, on a `marl_eval*.json` written by `experiments/report.py`.
 
-    python -m experiments.marl_eval_check experiments/results/mamujoco_cpu/marl_eval.json
+    python -m experiments.marl_eval_check experiments/results/mamujoco_cpu5/marl_eval.json
     python -m experiments.marl_eval_check FILE --plots DIR [--figures aggregate] [--metric win_rate]
 
 What an outside user of instadeepai/marl-eval (`id-marl-eval` 0.0.4, installed `--no-deps`:
