@@ -29,7 +29,9 @@ $(STAMP): requirements/lock.txt requirements/nodeps.txt pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 -m "not ray_cluster and not long" tests
 
-# what make test leaves out: Ant's known MJX failure (a strict xfail) and the jax-pin hang guard
+# what make test leaves out to stay within ~15 min: the end-to-end checks of 30 s to 2 min each (every MJX
+# one step against mamujoco_v1, two processes / two devices equal one, ...; the `long` marker in
+# pyproject.toml lists them), known failures (strict xfails) and the jax-pin hang guard
 test-long: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile -m long tests
 

@@ -24,7 +24,8 @@ def test_the_scenarios_cover_every_race_and_size():
     check_coverage(SCENARIOS)
 
 
-@pytest.mark.parametrize("env_name", SCENARIOS)
+# the 10 vs 10 and 10 vs 11 scenarios (~45 s each) in make test-long, which .ci/run runs
+@pytest.mark.parametrize("env_name", [SCENARIOS[0]] + [pytest.param(n, marks=pytest.mark.long) for n in SCENARIOS[1:]])
 def test_every_variant_on_combat_scenario(env_name):
     runs = run_every_variant(env_name, ["JUDGE=features"])
     for name, run in runs.items():

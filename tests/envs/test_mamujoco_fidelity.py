@@ -127,11 +127,14 @@ MJX_KNOWN_FAILURES = {
 }
 
 
-# The MJX one steps of the known failures (Ant's and the Humanoids' MJX compiles are the longest
-# here, ~2-2.5 min each on 2 cores)
-# run in `make test-long` (.ci/run runs it after make test), the rest in make test
-MJX_ONE_STEP_PARAMS = [pytest.param(n, marks=pytest.mark.long) if n in MJX_KNOWN_FAILURES else n
-                       for n in ONE_STEP_TASKS]
+# Every MJX one step runs in `make test-long` (.ci/run runs it after make test): each is a separate
+# MJX compile of 30-70 s on 2 cores (Ant's and the Humanoids' ~2-2.5 min), the largest share of
+# make test's time when they sat in it, while on CPU the envs run native physics, whose free runs
+# below stay in make test (but for the two Humanoids, the largest models, ~35 s each).
+MJX_ONE_STEP_PARAMS = [pytest.param(n, marks=pytest.mark.long) for n in ONE_STEP_TASKS]
+LONG_NATIVE = ("humanoid_9_8", "humanoidstandup_9_8")
+NATIVE_PARAMS = [pytest.param(n, marks=pytest.mark.long) if n in LONG_NATIVE else n
+                 for n in ONE_STEP_TASKS]
 
 
 def mjx_one_step(name):
@@ -214,7 +217,7 @@ def native_free_run(name):
     return env, rec, ref_rows, restart, out
 
 
-@pytest.fixture(scope="module", params=ONE_STEP_TASKS)
+@pytest.fixture(scope="module", params=NATIVE_PARAMS)
 def native_run(request):
     """`native_free_run` of each task."""
     return (request.param,) + native_free_run(request.param)

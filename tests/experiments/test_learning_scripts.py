@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
@@ -37,6 +38,7 @@ def test_seed_finals_and_curves_figure(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
+@pytest.mark.long
 def test_reward_diagnostics_of_a_run_folders_checkpoints(tmp_path, capsys):
     """`reward_diagnostics.py RUN=<folder>`: one JSON line per seed at each kept checkpoint, read
     from the saved TrainStates (no training): correlations in [-1, 1], one entry per agent."""

@@ -103,7 +103,7 @@ class Killed(Exception):
     """Stands in for the process dying."""
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_a_killed_and_resumed_entry_keeps_every_evaluation_step(tmp_path, monkeypatch):
     """The evaluation curve survives a kill (issue 28): killed after evaluating iteration 3 (the
     last checkpoint is 2), the resumed cell has the 4 evaluation steps of an unbroken run, the

@@ -359,7 +359,7 @@ PHASES = [("refuses connections", {"error_connection"}),
           ("recovered", set())]
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_imap_llm_trains_through_server_faults_and_counts_every_fallback(tmp_path, monkeypatch):
     """Real IMAP-LLM iterations (collect -> LLM judge over HTTP -> learn, `host.run`) while the
     fake server refuses, answers 500, times out, sends garbage, then recovers: the run never

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import jax
+import pytest
 import numpy as np
 
 from imap_jax.checkpoint import load_actor
@@ -72,6 +73,7 @@ def _rows(run_dir: Path):
     return [{k: v for k, v in row.items() if k != "time_s"} for row in rows]
 
 
+@pytest.mark.long
 def test_two_processes_equal_one_process_seed_by_seed(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)

@@ -16,6 +16,7 @@ TINY = ["ENV=toy_continuous", "NUM_ENVS=4", "ROLLOUT_LEN=16", "MINIBATCH_SIZE=32
 SMALL = TINY + ["ALGO=sparse_mappo"]    # the smallest program that trains: the CLI test compiles it twice
 
 
+@pytest.mark.long
 def test_sweep_cli_trains_the_grid_and_each_slot_equals_its_own_run(tmp_path, capsys):
     args = ["sweep", *SMALL, "SEEDS=2", "LR=1e-3,3e-2", "ENT_COEF=0,0.05", f"OUT_DIR={tmp_path}"]
     assert cli.main(args) == 0
