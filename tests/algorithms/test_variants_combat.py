@@ -2,7 +2,7 @@
 them every size (5 vs 5, 10 vs 10, 10 vs 11 with SMACv2's extra enemy), a Latin square over the
 nine scenarios rather than all nine, because each scenario is a separate compile per variant; all
 variants on protoss_5_vs_5, IMAP and a round-robin share of the other sparse-reward variants on the
-other two (variant_runs.variants_for).
+other two (variant_runs.variants_for), which run in make test-long.
 Episodes are cut at 4 steps, so (almost) every game is an undecided 0 vs 0 and the rule judge
 would label nothing: the feature judge labels the pairs here (as recommended early on combat)."""
 import pytest

@@ -15,8 +15,8 @@ import sys
 from pathlib import Path
 
 import jax
-import pytest
 import numpy as np
+import pytest
 
 from imap_jax.checkpoint import load_actor
 
