@@ -7,7 +7,8 @@
     python -m imap_jax train ENV=halfcheetah SEEDS=8 COORDINATOR=10.0.0.1:1234 NUM_PROCESSES=2 PROCESS_ID=0   # and PROCESS_ID=1
 
 Keys are Config fields in any case (see docs/trainer.md); `ENV_*` keys go to `envs.make`.
-Each run writes `runs/<env>_<algo>_<timestamp>/{config.json, metrics.jsonl, summary.json}`.
+Each run writes `runs/<env>_<algo>_<timestamp>/{config.json, metrics.jsonl, summary.json}`;
+`python -m imap_jax labels RUN=<run dir>` prints what its preference labels came to.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from typing import List, Optional, Tuple
 from imap_jax.config import ConfigError, parse_overrides, split_keys
 
 USAGE = ("usage: python -m imap_jax train|sweep [KEY=value ...]   (e.g. ENV=halfcheetah SEEDS=5)\n"
-         "       python -m imap_jax train RESUME=<run dir>   |   python -m imap_jax eval RUN=<run dir> EPISODES=10")
+         "       python -m imap_jax train RESUME=<run dir>   |   python -m imap_jax eval RUN=<run dir> EPISODES=10\n"
+         "       python -m imap_jax labels RUN=<run dir>   (what its preference labels came to, as JSON)")
 SWEEP_DEFAULT_SEEDS = 5
 RESUME_KEY = "resume"
 PROCESS_KEYS = ("coordinator", "num_processes", "process_id")   # multi-process runs
@@ -68,6 +70,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         from imap_jax.evaluate import main as evaluate_main
 
         return evaluate_main(overrides)
+    if command == "labels":
+        return labels(overrides)
     if command not in ("train", "sweep"):
         print(f"unknown command {command!r}; {USAGE}", file=sys.stderr)
         return 2
@@ -115,4 +119,22 @@ def train(overrides: List[str], resume_dir: Optional[str] = None) -> int:
         print(f"stopped: {err}", file=sys.stderr)
         return 1
     print(json.dumps({k: v for k, v in summary.items() if k != "curve"}, indent=2))
+    return 0
+
+
+def labels(overrides: List[str]) -> int:
+    """`labels RUN=<run dir>`: print `host.label_totals` of the run's metrics.jsonl (labelled pairs
+    per seed, the first labelled iteration, the reward model's fit and, with JUDGE=llm, the judge's
+    sums: pairs labelled by the model, fallbacks, "similar" answers, errors, retries, latency).
+    Works on a finished, running or killed run. Exit code 2 without a metrics.jsonl."""
+    from imap_jax import host
+
+    own, rest = split_keys(overrides, ("run",))
+    path = Path(own.get("run") or "") / host.METRICS_FILE
+    if rest or not own.get("run") or not path.is_file():
+        print(f"labels needs RUN=<run dir> holding {host.METRICS_FILE}"
+              + (f" (not found: {path})" if own.get("run") else "") + f"; {USAGE}", file=sys.stderr)
+        return 2
+    totals = host.label_totals(host._read_rows(path, upto=sys.maxsize))
+    print(json.dumps(totals, indent=2))
     return 0

@@ -180,6 +180,54 @@ def _row(metrics: Dict[str, np.ndarray], j: int, it: int, steps_per_iter: int, t
     return row
 
 
+JUDGE_SUMS = ("llm_labels", "fallbacks", "ties", "errors", "retries", "wall_s")   # judge/<name>
+FIT_LINES = 20   # label_totals' rm/pref_acc: the mean of the first and of the last this many
+
+
+def label_totals(rows: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+    """What a run's preference labels came to, from its metrics.jsonl rows (`summary.json`'s
+    `labels`, `python -m imap_jax labels RUN=<run dir>`); None for a run without a reward model.
+
+    Per seed (lists over seeds): `valid_pairs_mean` (mean of `rm/valid_pairs`, the labelled pairs
+    of an iteration's reward-model update), `first_labelled_iteration` / `_env_steps` (None: no
+    pair was ever labelled, the model followed its initialisation). Seed means: `pref_acc_first`
+    / `pref_acc_last` (mean `rm/pref_acc` over the first / last `FIT_LINES` rows with labels).
+    With a host judge (`judge/*` counters, JUDGE=llm; they count all seeds' pairs together):
+    `judge` = the sums of `judge/<JUDGE_SUMS>` over the rows, `pairs` = llm_labels + fallbacks
+    (every pair asked), `fallback_rate` = fallbacks / pairs (fallbacks are the pairs given the
+    rule label: failed requests and, under the paper's rule, the model's "similar" answers, which
+    `ties` counts), `latency_median_s` (median of `judge/latency_mean_s` over the rows that
+    answered a request), `cache_hit_rate` (mean over rows).
+    """
+    if not any("rm/valid_pairs" in r for r in rows):
+        return None
+    per_seed = [r.get("rm/valid_pairs_per_seed") or [r.get("rm/valid_pairs") or 0.0] for r in rows]
+    seeds = max(len(v) for v in per_seed)
+    firsts = []
+    for s in range(seeds):
+        first = next((r for r, v in zip(rows, per_seed) if s < len(v) and (v[s] or 0) > 0), None)
+        firsts.append(first)
+    labelled = [r for r in rows if (r.get("rm/valid_pairs") or 0) > 0 and r.get("rm/pref_acc") is not None]
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else None
+    out: Dict[str, Any] = {
+        "iterations": len(rows),
+        "valid_pairs_mean": [mean([v[s] or 0.0 for v in per_seed if s < len(v)]) for s in range(seeds)],
+        "first_labelled_iteration": [f["iteration"] if f else None for f in firsts],
+        "first_labelled_env_steps": [f["env_steps"] if f else None for f in firsts],
+        "pref_acc_first": mean([r["rm/pref_acc"] for r in labelled[:FIT_LINES]]),
+        "pref_acc_last": mean([r["rm/pref_acc"] for r in labelled[-FIT_LINES:]]),
+    }
+    if any("judge/llm_labels" in r for r in rows):
+        judge = {k: float(sum(r.get("judge/" + k) or 0.0 for r in rows)) for k in JUDGE_SUMS}
+        judge["pairs"] = judge["llm_labels"] + judge["fallbacks"]
+        judge["fallback_rate"] = judge["fallbacks"] / max(judge["pairs"], 1.0)
+        latencies = [r["judge/latency_mean_s"] for r in rows if (r.get("judge/latency_mean_s") or 0) > 0]
+        judge["latency_median_s"] = float(np.median(latencies)) if latencies else None
+        judge["cache_hit_rate"] = mean([r.get("judge/cache_hit_rate") or 0.0 for r in rows])
+        out["judge"] = judge
+    return out
+
+
 def _bad_update_message(metrics, j: int, it: int, limit: float, ckpt: Checkpointer) -> str:
     bad_seeds = [int(s) for s in np.nonzero(metrics[FINITE_KEY][:, j] < 0.5)[0]]
     s = bad_seeds[0]
@@ -352,6 +400,7 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
                     it = first + j + 1
                     row = _row(metrics, j, it, steps_per_iter, time_offset + time.time() - start)
                     log.write(json.dumps(row) + "\n")
+                    rows.append(row)
                     tb.write(row)
                     if np.any(metrics[FINITE_KEY][:, j] < 0.5):
                         log.flush()
@@ -379,12 +428,12 @@ def run(config: Config, run_dir: Optional[Path] = None, progress: bool = True, r
         "iterations": done, "env_steps_per_seed": done * steps_per_iter,
         "final_return": curve[-1][1] if curve else None, "wall_s": round(wall, 1),
         "env_steps_per_s": round(done * steps_per_iter * config.seeds / max(wall, 1e-9), 1),
-        "devices": int(mesh.devices.size), "processes": jax.process_count(), "curve": curve,
-        "run_dir": str(run_dir),
+        "devices": int(mesh.devices.size), "processes": jax.process_count(),
+        "labels": label_totals(rows), "curve": curve, "run_dir": str(run_dir),
     }
     if primary:
         write_json_atomic(run_dir / "summary.json", summary)
     return summary
 
 
-__all__ = ["run", "Runner", "NonFiniteLoss", "ResumeError", "config_of", "host_judge_metrics"]
+__all__ = ["run", "Runner", "label_totals", "NonFiniteLoss", "ResumeError", "config_of", "host_judge_metrics"]

@@ -418,5 +418,10 @@ def test_imap_llm_trains_through_server_faults_and_counts_every_fallback(tmp_pat
         else:
             assert row["judge/fallbacks"] == 0 and row["judge/llm_labels"] == pairs, (name, row)
             assert not errors and row["judge/errors"] == 0
+    # summary.json's label totals: the log's per-iteration counters add up to the judge's own sums
+    totals = summary["labels"]["judge"]
+    for name in ("llm_labels", "fallbacks", "retries"):
+        assert totals[name] == built[0].totals.get(name, 0), name
+    assert totals["pairs"] == len(PHASES) * pairs and 0 < totals["fallback_rate"] < 1
     saved = json.loads((tmp_path / "run" / host.CONFIG_FILE).read_text())
     assert (saved["llm_url"], saved["llm_model"], saved["llm_timeout_s"]) == (server.url, "fake-model", 0.25)

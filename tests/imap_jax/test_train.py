@@ -219,6 +219,9 @@ def test_cli_train_imap_hyper_mixer_per_agent_params_on_toy_discrete(tmp_path, c
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["iterations"] == 3 and summary["env_steps_per_seed"] == 192
     assert summary["final_return"] is not None
+    labels = summary["labels"]   # labelled from the first iteration; a rule judge: no judge sums
+    assert labels["first_labelled_iteration"] == [1] and "judge" not in labels
+    assert labels["valid_pairs_mean"] == [pytest.approx(np.mean([x["rm/valid_pairs"] for x in lines]))]
     # per-agent parameters: a leading agent axis on every actor weight
     trainer = Trainer(parse_overrides(args[1:]))
     shapes = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
