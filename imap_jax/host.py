@@ -180,7 +180,6 @@ def _row(metrics: Dict[str, np.ndarray], j: int, it: int, steps_per_iter: int, t
     return row
 
 
-JUDGE_SUMS = ("llm_labels", "fallbacks", "ties", "errors", "retries", "wall_s")   # judge/<name>
 FIT_LINES = 20   # label_totals' rm/pref_acc: the mean of the first and of the last this many
 
 
@@ -193,7 +192,7 @@ def label_totals(rows: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
     pair was ever labelled, the model followed its initialisation). Seed means: `pref_acc_first`
     / `pref_acc_last` (mean `rm/pref_acc` over the first / last `FIT_LINES` rows with labels).
     With a host judge (`judge/*` counters, JUDGE=llm; they count all seeds' pairs together):
-    `judge` = the sums of `judge/<JUDGE_SUMS>` over the rows, `pairs` = llm_labels + fallbacks
+    `judge` = the sums of `judge/<name>` over the rows for the judge's `llm.SUMMED_STATS`, `pairs` = llm_labels + fallbacks
     (every pair asked), `fallback_rate` = fallbacks / pairs (fallbacks are the pairs given the
     rule label: failed requests and, under the paper's rule, the model's "similar" answers, which
     `ties` counts), `latency_median_s` (median of `judge/latency_mean_s` over the rows that
@@ -203,10 +202,8 @@ def label_totals(rows: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
         return None
     per_seed = [r.get("rm/valid_pairs_per_seed") or [r.get("rm/valid_pairs") or 0.0] for r in rows]
     seeds = max(len(v) for v in per_seed)
-    firsts = []
-    for s in range(seeds):
-        first = next((r for r, v in zip(rows, per_seed) if s < len(v) and (v[s] or 0) > 0), None)
-        firsts.append(first)
+    firsts = [next((r for r, v in zip(rows, per_seed) if s < len(v) and (v[s] or 0) > 0), None)
+              for s in range(seeds)]
     labelled = [r for r in rows if (r.get("rm/valid_pairs") or 0) > 0 and r.get("rm/pref_acc") is not None]
     mean = lambda xs: float(np.mean(xs)) if len(xs) else None
     out: Dict[str, Any] = {
@@ -218,7 +215,9 @@ def label_totals(rows: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
         "pref_acc_last": mean([r["rm/pref_acc"] for r in labelled[-FIT_LINES:]]),
     }
     if any("judge/llm_labels" in r for r in rows):
-        judge = {k: float(sum(r.get("judge/" + k) or 0.0 for r in rows)) for k in JUDGE_SUMS}
+        from imap_jax.judges.llm import SUMMED_STATS   # only runs with a host LLM judge log these
+
+        judge = {k: float(sum(r.get("judge/" + k) or 0.0 for r in rows)) for k in SUMMED_STATS}
         judge["pairs"] = judge["llm_labels"] + judge["fallbacks"]
         judge["fallback_rate"] = judge["fallbacks"] / max(judge["pairs"], 1.0)
         latencies = [r["judge/latency_mean_s"] for r in rows if (r.get("judge/latency_mean_s") or 0) > 0]

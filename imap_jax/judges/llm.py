@@ -417,7 +417,7 @@ class LLMJudge:
         stats["latency_mean_s"] = float(np.mean(latencies)) if latencies else 0.0
         stats["wall_s"] = time.monotonic() - start
         for name, value in stats.items():
-            if name not in ("cache_hit_rate", "latency_mean_s"):
+            if name not in PER_CALL_STATS:
                 self.totals[name] = self.totals.get(name, 0) + value
         return p.astype(np.float32), valid, stats
 
@@ -446,6 +446,9 @@ class LLMJudge:
 
 LOGGED_STATS = ("llm_labels", "fallbacks", "cache_hit_rate", "latency_mean_s", "wall_s",
                 "retries", "ties")
+PER_CALL_STATS = ("cache_hit_rate", "latency_mean_s")   # rates of one call: not added into `totals`
+# the logged `judge/<name>` counts that add up over calls (host.label_totals sums them over a run)
+SUMMED_STATS = tuple(k for k in LOGGED_STATS if k not in PER_CALL_STATS) + ("errors",)
 
 
 def judge_metrics(stats: Dict[str, float], prefix: str = "judge/") -> Dict[str, float]:
