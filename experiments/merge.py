@@ -10,8 +10,9 @@ with the paper's numbers, `curves.png`, `boxes.png`, `marl_eval.json`, as `exper
 - every file must hold the same experiment and budget (name, seeds, evaluation episodes, Config
   overrides), else nothing is written and the difference is named;
 - a (task, entry) of a SRC replaces that (task, entry) in DEST, all its seeds (later SRC wins);
-- each run keeps where it came from: the `date`, `machine` and `command` of its file (a run that
-  already has them keeps its own), and its `code` (the commit `experiments.run` recorded);
+- each run keeps where it came from: the `date`, `machine`, `command` and `code` (commit)
+  `experiments.run` recorded for it (a run of an older file without them takes its file's
+  top-level ones, which name only the file's last writer);
   DEST's top-level `date` (sorted) and `machine` list the distinct values of its runs;
 - paths are not carried over: a run directory is written relative to its file's OUT
   (`<OUT>/combat_cpu/runs/...`) and `OUT=` in a command becomes `OUT=<out>`.

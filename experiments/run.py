@@ -441,12 +441,15 @@ def code_version() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+def utc_now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+
+
 def write_results(path: Path, experiment: Experiment, opts, command: str, runs) -> None:
     results = {"experiment": experiment.label,
                "budget": {"name": opts["budget"], "seeds": opts["seeds"],
                           "eval_episodes": opts["eval_episodes"], "overrides": opts["overrides"]},
-               "machine": machine(), "command": command,
-               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": runs}
+               "machine": machine(), "command": command, "date": utc_now(), "runs": runs}
     write_results_file(path, results)
 
 
@@ -518,8 +521,8 @@ def run_cell(cell: Cell, eval_episodes: int, code: str, budget: Dict[str, object
             return rows
         (run_dir / CELL_FILE).unlink(missing_ok=True)
         rows = train_entry(cell.task, cell.label, cell.config, run_dir, eval_episodes)
-        for row in rows:
-            row["code"] = code
+        for row in rows:   # where and when it was trained (on a cluster, the node's machine)
+            row.update(code=code, machine=machine(), date=utc_now())
             if cell.seeds:
                 row[SEED_GROUP_KEY] = len(cell.seeds)
         tmp = run_dir / (CELL_FILE + ".tmp")
@@ -548,6 +551,12 @@ class Results:
         return set(seeds) <= held if seeds else bool(held)
 
     def record(self, rows: Sequence[Dict[str, object]] = ()) -> None:
+        """Add `rows` (one cell's) to the file. Each row keeps its own provenance: the `command`
+        of the process recording it (one OUT collects the runs of many commands, and the file's
+        top-level `command` is only its last writer's), and `date` and `machine` where
+        `run_cell` left none (a cell.json of older code)."""
+        own = {"command": self.command, "date": utc_now(), "machine": machine()}
+        rows = [{**own, **row} for row in rows]
         with locked(self.path.with_name(self.path.name + ".lock")):
             base = [] if self.fresh else self._read()
             self.runs = replace_entries(base, rows) if rows else base

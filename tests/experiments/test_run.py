@@ -167,8 +167,9 @@ def test_rows_of_a_seed_group_replace_only_their_seeds():
 
 def test_seed_groups_are_cells_of_their_own(tmp_path, capsys):
     """`SEED_GROUP=1 SEEDS=2`: each seed of an entry is a cell (its own run directory, SEED=s
-    SEEDS=1), listed with the command that runs it alone; the merged results hold both seeds; a
-    rerun skips both; a group size that does not divide SEEDS is refused."""
+    SEEDS=1), listed with the command that runs it alone; the merged results hold both seeds, each
+    with the command that trained it; a rerun skips both; a group size that does not divide SEEDS
+    is refused."""
     args = ["toy", "ENVS=toy_discrete", "ALGOS=sparse_mappo", "SEEDS=2", "SEED_GROUP=1", "EVAL_EPISODES=2",
             f"OUT={tmp_path}"]
     assert run.main(args + ["LIST=true"]) == 0
@@ -183,6 +184,11 @@ def test_seed_groups_are_cells_of_their_own(tmp_path, capsys):
     assert "seeds 1-1: already in" in out and "training seeds 0-0" in out
     results = json.loads((tmp_path / "toy_reduced" / "results.json").read_text())
     assert sorted(r["seed"] for r in results["runs"]) == [0, 1]
+    # each run names the command that trained it, not the file's last writer (two commands, one OUT)
+    command = {r["seed"]: r["command"] for r in results["runs"]}
+    assert command[1].endswith("CELL=1") and "CELL=" not in command[0]
+    assert results["command"] == command[0]
+    assert all(r["date"].endswith("UTC") and "CPU cores" in r["machine"] for r in results["runs"])
     runs = sorted(p.name for p in (tmp_path / "toy_reduced" / "runs").iterdir())
     assert runs == ["toy_discrete_sparse_mappo_seeds0-0", "toy_discrete_sparse_mappo_seeds1-1"]
     assert json.loads((tmp_path / "toy_reduced" / "runs" / runs[1] / "config.json").read_text())["seed"] == 1
