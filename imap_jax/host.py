@@ -51,6 +51,7 @@ from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this m
     save_actor, write_json_atomic,
 )
 from imap_jax.config import Config, ConfigError
+from imap_jax.judges.llm import SUMMED_STATS
 from imap_jax.keys import missing_extra
 from imap_jax.train import FINITE_KEY, LOSS_MARK, RETURN_KEY, Trainer, TrainState, older_layouts
 
@@ -215,8 +216,6 @@ def label_totals(rows: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
         "pref_acc_last": mean([r["rm/pref_acc"] for r in labelled[-FIT_LINES:]]),
     }
     if any("judge/llm_labels" in r for r in rows):
-        from imap_jax.judges.llm import SUMMED_STATS   # only runs with a host LLM judge log these
-
         judge = {k: float(sum(r.get("judge/" + k) or 0.0 for r in rows)) for k in SUMMED_STATS}
         judge["pairs"] = judge["llm_labels"] + judge["fallbacks"]
         judge["fallback_rate"] = judge["fallbacks"] / max(judge["pairs"], 1.0)
