@@ -521,8 +521,9 @@ def run_cell(cell: Cell, eval_episodes: int, code: str, budget: Dict[str, object
             return rows
         (run_dir / CELL_FILE).unlink(missing_ok=True)
         rows = train_entry(cell.task, cell.label, cell.config, run_dir, eval_episodes)
-        for row in rows:   # where and when it was trained (on a cluster, the node's machine)
-            row.update(code=code, machine=machine(), date=utc_now())
+        trained = {"code": code, "machine": machine(), "date": utc_now()}   # on a cluster: the node's
+        for row in rows:
+            row.update(trained)
             if cell.seeds:
                 row[SEED_GROUP_KEY] = len(cell.seeds)
         tmp = run_dir / (CELL_FILE + ".tmp")
@@ -555,8 +556,9 @@ class Results:
         of the process recording it (one OUT collects the runs of many commands, and the file's
         top-level `command` is only its last writer's), and `date` and `machine` where
         `run_cell` left none (a cell.json of older code)."""
-        own = {"command": self.command, "date": utc_now(), "machine": machine()}
-        rows = [{**own, **row} for row in rows]
+        if rows:
+            own = {"command": self.command, "date": utc_now(), "machine": machine()}
+            rows = [{**own, **row} for row in rows]
         with locked(self.path.with_name(self.path.name + ".lock")):
             base = [] if self.fresh else self._read()
             self.runs = replace_entries(base, rows) if rows else base
