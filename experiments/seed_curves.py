@@ -1,11 +1,13 @@
 """Training metrics of several runs side by side, one line per seed: which seeds collapse, and when.
 
-    python -m experiments.seed_curves <run dir> [<run dir> ...] OUT=<png> [KEYS=a,b] [EVERY=10]
+    python -m experiments.seed_curves <run dir> [<run dir> ...] OUT=<png> [KEYS=a,b] [EVERY=10] [LOG=a,b]
 
 Each run dir is a trainer run (`metrics.jsonl`, `config.json`). A key is drawn per seed from
 `<key>_per_seed` where the run logged it (`imap_jax.host.PER_SEED_KEYS`), else as the seed mean
-(dashed). Points are averaged over EVERY iterations. Beside the figure, `<png>.json` holds the
-plotted values, so a number quoted from the figure can be read back.
+(dashed). Points are averaged over EVERY iterations. Runs of one method share a colour; the run
+dirs of one method's seed groups (`SEED_GROUP=`) are kept apart in the numbers as `<label>
+SEED=<s>`. Beside the figure, `<png>.json` holds the plotted values, so a number quoted from the
+figure can be read back. The keys named in LOG= get a log y axis.
 """
 from __future__ import annotations
 
@@ -57,7 +59,8 @@ def label_of(run_dir: Path) -> str:
     return f"{cfg['env']} {cfg['algo']}{extra}"
 
 
-def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS, every: int = 10) -> Path:
+def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS, every: int = 10,
+         log: Sequence[str] = ()) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,8 +68,12 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
 
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
     data: Dict[str, Dict[str, Dict]] = {}
-    for i, run_dir in enumerate(run_dirs):
-        rows, label = load_rows(run_dir), label_of(run_dir)
+    labels = [label_of(d) for d in run_dirs]
+    colours = {lab: i for i, lab in enumerate(dict.fromkeys(labels))}   # one colour per method
+    for run_dir, label in zip(run_dirs, labels):
+        rows, i, first = load_rows(run_dir), colours[label], label not in {k.split(" SEED=")[0] for k in data}
+        if labels.count(label) > 1:        # seed groups of one method (SEED_GROUP=): one key per group
+            label = f"{label} SEED={json.loads((run_dir / 'config.json').read_text()).get('seed', 0)}"
         data[label] = {}
         for ax, key in zip(axes[0], keys):
             got = series(rows, key, every)
@@ -77,9 +84,11 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
                                 "values": np.round(vals, 4).T.tolist()}
             for s in range(vals.shape[1]):
                 ax.plot(steps, vals[:, s], color=f"C{i}", ls="-" if per_seed else "--", lw=1.2,
-                        label=label if s == 0 else None)
+                        label=label.split(" SEED=")[0] if s == 0 and first else None)
     for ax, key in zip(axes[0], keys):
-        ax.set_title(key)
+        ax.set_title(key + (" (log)" if key in log else ""))
+        if key in log:
+            ax.set_yscale("log")
         ax.set_xlabel("env steps per seed")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
@@ -95,7 +104,7 @@ def main(argv: Sequence[str]) -> int:
     from imap_jax import split_keys
 
     dirs = [a for a in argv if "=" not in a]
-    own, _ = split_keys([a for a in argv if "=" in a], ("out", "keys", "every"))
+    own, _ = split_keys([a for a in argv if "=" in a], ("out", "keys", "every", "log"))
     if not dirs or "out" not in own:
         print(__doc__.strip().splitlines()[2].strip())
         return 2
@@ -104,7 +113,12 @@ def main(argv: Sequence[str]) -> int:
         print(f"no metrics.jsonl in {', '.join(missing)}")
         return 2
     keys = own["keys"].split(",") if "keys" in own else DEFAULT_KEYS
-    print(plot([Path(d) for d in dirs], Path(own["out"]), keys, int(own.get("every", 10))))
+    log = own["log"].split(",") if "log" in own else ()
+    unknown = set(log) - set(keys)
+    if unknown:
+        print(f"LOG= names {', '.join(sorted(unknown))}, not among the plotted KEYS={','.join(keys)}")
+        return 2
+    print(plot([Path(d) for d in dirs], Path(own["out"]), keys, int(own.get("every", 10)), log))
     return 0
 
 

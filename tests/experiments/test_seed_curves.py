@@ -41,3 +41,15 @@ def test_plot_writes_the_figure_and_its_numbers(tmp_path):
     assert set(data) == {"terran_5_vs_5 imap RM_WARMUP=1", "terran_5_vs_5 sparse_mappo RM_WARMUP=1"}
     assert len(data["terran_5_vs_5 imap RM_WARMUP=1"]["ppo/entropy"]["values"]) == 2   # two seeds
     assert seed_curves.main([str(tmp_path / "missing"), f"OUT={out}"]) == 2
+    assert seed_curves.main([str(d) for d in dirs] + [f"OUT={out}", "LOG=ppo/entropy"]) == 0
+    assert seed_curves.main([str(d) for d in dirs] + [f"OUT={out}", "LOG=ppo/kl"]) == 2   # not plotted
+
+
+def test_seed_groups_of_one_method_keep_their_own_numbers(tmp_path):
+    a, b = _run(tmp_path / "a", "imap", True), _run(tmp_path / "b", "imap", True)
+    cfg = json.loads((b / "config.json").read_text())
+    (b / "config.json").write_text(json.dumps({**cfg, "seed": 3}))
+    out = tmp_path / "groups.png"
+    assert seed_curves.main([str(a), str(b), f"OUT={out}", "EVERY=2"]) == 0
+    data = json.loads(out.with_name("groups.png.json").read_text())
+    assert set(data) == {"terran_5_vs_5 imap RM_WARMUP=1 SEED=0", "terran_5_vs_5 imap RM_WARMUP=1 SEED=3"}
