@@ -70,10 +70,12 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
     data: Dict[str, Dict[str, Dict]] = {}
     labels = [label_of(d) for d in run_dirs]
     colours = {lab: i for i, lab in enumerate(dict.fromkeys(labels))}   # one colour per method
-    for run_dir, label in zip(run_dirs, labels):
-        rows, i, first = load_rows(run_dir), colours[label], label not in {k.split(" SEED=")[0] for k in data}
-        if labels.count(label) > 1:        # seed groups of one method (SEED_GROUP=): one key per group
-            label = f"{label} SEED={json.loads((run_dir / 'config.json').read_text()).get('seed', 0)}"
+    in_legend = set()
+    for run_dir, method in zip(run_dirs, labels):
+        rows, i = load_rows(run_dir), colours[method]
+        label = method
+        if labels.count(method) > 1:       # seed groups of one method (SEED_GROUP=): one key per group
+            label = f"{method} SEED={json.loads((run_dir / 'config.json').read_text()).get('seed', 0)}"
         data[label] = {}
         for ax, key in zip(axes[0], keys):
             got = series(rows, key, every)
@@ -84,7 +86,8 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
                                 "values": np.round(vals, 4).T.tolist()}
             for s in range(vals.shape[1]):
                 ax.plot(steps, vals[:, s], color=f"C{i}", ls="-" if per_seed else "--", lw=1.2,
-                        label=label.split(" SEED=")[0] if s == 0 and first else None)
+                        label=None if (key, method) in in_legend else method)
+                in_legend.add((key, method))          # one legend entry per method and panel
     for ax, key in zip(axes[0], keys):
         ax.set_title(key + (" (log)" if key in log else ""))
         if key in log:
