@@ -63,6 +63,23 @@ def _corr(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(x[ok], y[ok])[0, 1])
 
 
+def _chance_max_r(X: Sequence[np.ndarray], change: np.ndarray, shuffles: int) -> float:
+    """95th percentile over `shuffles` permutations of `change [C]` (fixed seed) of the largest |r|
+    of any metric `x [C]` in `X` (NaN where unlogged) with the permuted changes. Each metric is
+    standardised once; the permutations are correlated with it in one product `[P, C'] @ [C']`."""
+    rng = np.random.default_rng(0)
+    perms = np.stack([rng.permutation(change) for _ in range(shuffles)])           # [P, C]
+    best = np.zeros(shuffles)
+    for x in X:
+        ok = ~np.isnan(x)
+        zx = (x[ok] - x[ok].mean()) / x[ok].std()
+        p = perms[:, ok]
+        sd = p.std(axis=1)
+        r = (p - p.mean(axis=1, keepdims=True)) @ zx / (ok.sum() * np.where(sd > 0, sd, np.nan))
+        best = np.fmax(best, np.abs(r))
+    return float(np.percentile(best, 95))
+
+
 def swings(evals: Sequence[Dict], rows: Sequence[Dict], seed: int = 0, start: float = 2e6, window: int = 10,
            shuffles: int = 2000) -> Dict:
     """One seed's swing statistics over the evaluations at or after `start` env steps (see the module doc)."""
@@ -75,9 +92,7 @@ def swings(evals: Sequence[Dict], rows: Sequence[Dict], seed: int = 0, start: fl
     windows = metric_windows(rows, [e["iteration"] for e in ev], seed, window)
     corr = {k: _corr(x[:-1], change) for k, x in windows.items()}
     corr = {k: r for k, r in corr.items() if not np.isnan(r)}
-    rng = np.random.default_rng(0)
     X = [windows[k][:-1] for k in corr]
-    null = [max(abs(_corr(x, perm)) for x in X) for perm in (rng.permutation(change) for _ in range(shuffles))] if X else []
     ranked = sorted(corr.items(), key=lambda kv: -abs(kv[1]))
     return {
         "seed": seed, "from_steps": start, "evaluations": len(ev), "changes": len(change),
@@ -87,15 +102,17 @@ def swings(evals: Sequence[Dict], rows: Sequence[Dict], seed: int = 0, start: fl
         "spread_within": float(returns.std(axis=1).mean()),
         "spread_between": float(change.std()),
         "metrics": len(corr),
-        "chance_max_r": float(np.percentile(null, 95)) if null else float("nan"),
+        "chance_max_r": _chance_max_r(X, change, shuffles) if X else float("nan"),
         "correlations": dict(ranked),
     }
 
 
 def main(argv: Sequence[str]) -> int:
-    opts = dict(a.split("=", 1) for a in argv if "=" in a)
+    from imap_jax import split_keys
+
     dirs = [Path(a) for a in argv if "=" not in a]
-    unknown = set(opts) - {"FROM", "WINDOW", "SHUFFLES", "JSON"}
+    opts, rest = split_keys([a for a in argv if "=" in a], ("from", "window", "shuffles", "json"))
+    unknown = {a.split("=", 1)[0].strip() for a in rest}
     if len(dirs) != 1 or unknown:
         print(__doc__, file=sys.stderr)
         if unknown:
@@ -109,7 +126,7 @@ def main(argv: Sequence[str]) -> int:
     evals, rows = _jsonl(run / "eval.jsonl"), _jsonl(run / "metrics.jsonl")
     results = []
     for s in range(len(evals[0]["score"])):
-        r = swings(evals, rows, s, float(opts.get("FROM", 2e6)), int(opts.get("WINDOW", 10)), int(opts.get("SHUFFLES", 2000)))
+        r = swings(evals, rows, s, float(opts.get("from", 2e6)), int(opts.get("window", 10)), int(opts.get("shuffles", 2000)))
         results.append(r)
         top = ", ".join(f"{k} {v:+.2f}" for k, v in list(r["correlations"].items())[:3])
         print(f"seed {s}: {r['evaluations']} evaluations from {r['from_steps']:,.0f} steps, score "
@@ -117,9 +134,9 @@ def main(argv: Sequence[str]) -> int:
               f"{r['episodes_per_eval']} episodes spread by {r['spread_within']:,.1f}, successive evaluations by "
               f"{r['spread_between']:,.1f}\n  largest |r| of {r['metrics']} metrics with the next change "
               f"({r['changes']} changes): {top}; chance (95% of the shuffled max): {r['chance_max_r']:.2f}")
-    if "JSON" in opts:
-        Path(opts["JSON"]).parent.mkdir(parents=True, exist_ok=True)
-        Path(opts["JSON"]).write_text(json.dumps(results, indent=1) + "\n")
+    if "json" in opts:
+        Path(opts["json"]).parent.mkdir(parents=True, exist_ok=True)
+        Path(opts["json"]).write_text(json.dumps(results, indent=1) + "\n")
     return 0
 
 
