@@ -23,15 +23,11 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, Sequence
 
 import numpy as np
 
 SKIP = ("iteration", "env_steps", "time_s")
-
-
-def _jsonl(path: Path) -> List[Dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def metric_windows(rows: Sequence[Dict], iterations: Sequence[int], seed: int, window: int) -> Dict[str, np.ndarray]:
@@ -108,7 +104,7 @@ def swings(evals: Sequence[Dict], rows: Sequence[Dict], seed: int = 0, start: fl
 
 
 def main(argv: Sequence[str]) -> int:
-    from imap_jax import split_keys
+    from imap_jax import read_jsonl, split_keys
 
     dirs = [Path(a) for a in argv if "=" not in a]
     opts, rest = split_keys([a for a in argv if "=" in a], ("from", "window", "shuffles", "json"))
@@ -123,7 +119,7 @@ def main(argv: Sequence[str]) -> int:
         if not (run / name).is_file():
             print(f"{run}: no {name}: not a trainer run folder", file=sys.stderr)
             return 2
-    evals, rows = _jsonl(run / "eval.jsonl"), _jsonl(run / "metrics.jsonl")
+    evals, rows = read_jsonl(run / "eval.jsonl"), read_jsonl(run / "metrics.jsonl")
     results = []
     for s in range(len(evals[0]["score"])):
         r = swings(evals, rows, s, float(opts.get("from", 2e6)), int(opts.get("window", 10)), int(opts.get("shuffles", 2000)))

@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from imap_jax import parse_overrides, run  # noqa: E402
+from imap_jax import METRICS_FILE, parse_overrides, read_jsonl, run  # noqa: E402
 
 # The reduced budget: 200-step episodes (the paper: 1000; ENV_EPISODE_LENGTH=1000 restores it) so
 # that a few hundred thousand steps give about a thousand sparse returns and preference episodes
@@ -52,7 +52,7 @@ def _final(curve):
 
 def per_seed(run_dir: Path):
     """`(env_steps [I], returns [I, seeds])` from a run's metrics.jsonl (NaN where none finished)."""
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = read_jsonl(run_dir / METRICS_FILE)
     steps = np.array([r["env_steps"] for r in rows])
     rets = np.array([[np.nan if x is None else x for x in r["train/episode_return_per_seed"]] for r in rows])
     return steps, rets

@@ -15,7 +15,7 @@ from typing import List, Sequence
 
 import numpy as np
 
-from imap_jax import CONFIG_FILE, EVAL_FILE, METRICS_FILE, RETURN_KEY, key_value
+from imap_jax import CONFIG_FILE, EVAL_FILE, METRICS_FILE, RETURN_KEY, key_value, read_jsonl
 
 OPTIONS = ("out", "window")
 
@@ -32,7 +32,7 @@ def smoothed(values: np.ndarray, window: int) -> np.ndarray:
 
 def curve(run_dir: Path):
     """`-> (env_steps [K], training return [K])` from a run's metrics.jsonl (NaN where no episode ended)."""
-    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
+    rows = read_jsonl(run_dir / METRICS_FILE)
     steps = np.array([r["env_steps"] for r in rows], float)
     ret = np.array([np.nan if r.get(RETURN_KEY) is None else r[RETURN_KEY] for r in rows], float)
     return steps, ret

@@ -45,7 +45,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.imap_vs_sparse_halfcheetah import REDUCED_BUDGET  # noqa: E402
 from imap_jax import (  # noqa: E402
-    CKPT_DIR, Checkpointer, Trainer, config_of, load_checkpoint, parse_overrides, run, split_keys,
+    CKPT_DIR, METRICS_FILE, Checkpointer, Trainer, config_of, load_checkpoint, parse_overrides, read_jsonl, run,
+    split_keys,
 )
 
 
@@ -152,7 +153,7 @@ def main(argv):
         if iteration % every:
             return
         d = jax.device_get(diagnose(state))
-        rows = [json.loads(line) for line in (out / "run" / "metrics.jsonl").read_text().splitlines()]
+        rows = read_jsonl(out / "run" / METRICS_FILE)
         recent = np.array([r["train/episode_return_per_seed"] for r in rows[-every:]], dtype=float)
         ret = np.nanmean(recent, axis=0)
         with open(log_path, "a") as log:

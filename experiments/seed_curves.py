@@ -6,7 +6,8 @@ Each run dir is a trainer run (`metrics.jsonl`, `config.json`). A key is drawn p
 `<key>_per_seed` where the run logged it (`imap_jax.host.PER_SEED_KEYS`), else as the seed mean
 (dashed). Points are averaged over EVERY iterations. Runs of one method share a colour; the run
 dirs of one method's seed groups (`SEED_GROUP=`) are kept apart in the numbers as `<label>
-SEED=<s>`. Beside the figure, `<png>.json` holds the plotted values, so a number quoted from the
+SEED=<s>` (the same group from two OUTs: the second also names its run dir). A running run can
+be drawn: its torn last line is dropped (`imap_jax.read_jsonl`). Beside the figure, `<png>.json` holds the plotted values, so a number quoted from the
 figure can be read back. The keys named in LOG= get a log y axis.
 """
 from __future__ import annotations
@@ -23,7 +24,10 @@ DEFAULT_KEYS = ("train/episode_return", "ppo/entropy", "rm/valid_pairs")
 
 
 def load_rows(run_dir: Path) -> List[Dict]:
-    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    """A run's metrics.jsonl rows (one per iteration; a running run's torn last line dropped)."""
+    from imap_jax import METRICS_FILE, read_jsonl
+
+    return read_jsonl(run_dir / METRICS_FILE)
 
 
 def series(rows: Sequence[Dict], key: str, every: int):
@@ -49,11 +53,10 @@ LABEL_KEYS = ("judge", "rm_warmup", "pref_gamma", "ties", "awbc_beta", "awbc_nor
               "local_delta", "pref_buffer", "pref_labels", "ent_coef")
 
 
-def label_of(run_dir: Path) -> str:
-    """`"<env> <algo>"` and every LABEL_KEYS option the run set away from its default."""
+def label_of(cfg: Dict) -> str:
+    """`"<env> <algo>"` and every LABEL_KEYS option a run's config.json set away from its default."""
     from imap_jax import Config
 
-    cfg = json.loads((run_dir / "config.json").read_text())
     defaults = {f.name: f.default for f in dataclasses.fields(Config)}
     extra = "".join(f" {k.upper()}={cfg[k]}" for k in LABEL_KEYS if k in cfg and cfg[k] != defaults[k])
     return f"{cfg['env']} {cfg['algo']}{extra}"
@@ -68,14 +71,17 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
 
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
     data: Dict[str, Dict[str, Dict]] = {}
-    labels = [label_of(d) for d in run_dirs]
+    cfgs = [json.loads((d / "config.json").read_text()) for d in run_dirs]
+    labels = [label_of(cfg) for cfg in cfgs]
     colours = {lab: i for i, lab in enumerate(dict.fromkeys(labels))}   # one colour per method
     in_legend = set()
-    for run_dir, method in zip(run_dirs, labels):
+    for run_dir, cfg, method in zip(run_dirs, cfgs, labels):
         rows, i = load_rows(run_dir), colours[method]
         label = method
         if labels.count(method) > 1:       # seed groups of one method (SEED_GROUP=): one key per group
-            label = f"{method} SEED={json.loads((run_dir / 'config.json').read_text()).get('seed', 0)}"
+            label = f"{method} SEED={cfg.get('seed', 0)}"
+        if label in data:                  # the same seed group twice (two OUTs): keep both
+            label = f"{label} ({run_dir})"
         data[label] = {}
         for ax, key in zip(axes[0], keys):
             got = series(rows, key, every)

@@ -26,7 +26,7 @@ API = {
     # the host side: training, run folders, evaluation, trained policies
     "run": "host", "Runner": "host", "CONFIG_FILE": "checkpoint", "METRICS_FILE": "checkpoint",
     "CKPT_DIR": "checkpoint", "Checkpointer": "checkpoint", "config_of": "checkpoint",
-    "load_checkpoint": "evaluate", "make_evaluator": "evaluate", "WON_KEY": "evaluate", "EVAL_FILE": "evaluate",
+    "read_jsonl": "checkpoint", "load_checkpoint": "evaluate", "make_evaluator": "evaluate", "WON_KEY": "evaluate", "EVAL_FILE": "evaluate",
     "load_policy": "policy",
 }
 __all__ = sorted(API)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
@@ -42,6 +42,25 @@ ENV_PHYSICS_KEY = "env_physics"  # config.json: the physics backend the run used
 
 class ResumeError(RuntimeError):
     """A run directory that cannot be resumed or read (no config or no checkpoint)."""
+
+
+def read_jsonl(path: os.PathLike) -> List[Dict[str, Any]]:
+    """The rows of a JSON-lines file of a run directory (`metrics.jsonl`, `eval.jsonl`), blank
+    lines skipped. A last line that does not parse is dropped: the file of a running or killed run
+    may end in a half-written line. A line that does not parse anywhere else raises ValueError
+    naming the file and line."""
+    lines = Path(path).read_text().splitlines()
+    rows = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if n == len(lines):
+                break
+            raise ValueError(f"{path}: line {n} is not JSON ({e.msg})") from None
+    return rows
 
 
 def run_record(config: Config, env) -> Dict[str, Any]:

@@ -47,8 +47,8 @@ import numpy as np
 
 from imap_jax import parallel, preferences
 from imap_jax.checkpoint import (  # noqa: F401  (config_of, ResumeError: this module's API too)
-    CKPT_DIR, CONFIG_FILE, METRICS_FILE, TB_DIR, Checkpointer, ResumeError, config_of, run_record,
-    save_actor, write_json_atomic,
+    CKPT_DIR, CONFIG_FILE, METRICS_FILE, TB_DIR, Checkpointer, ResumeError, config_of, read_jsonl,
+    run_record, save_actor, write_json_atomic,
 )
 from imap_jax.config import Config, ConfigError
 from imap_jax.judges.llm import SUMMED_STATS
@@ -146,16 +146,9 @@ class Runner:
 
 def _read_rows(path: Path, upto: int) -> List[Dict[str, Any]]:
     """metrics.jsonl rows with iteration <= upto (a torn last line is dropped)."""
-    rows = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if row.get("iteration", 0) <= upto:
-                rows.append(row)
-    return rows
+    if not path.exists():
+        return []
+    return [row for row in read_jsonl(path) if row.get("iteration", 0) <= upto]
 
 
 def _rewrite_rows(path: Path, rows: List[Dict[str, Any]]) -> None:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from experiments import eval_swings
+from imap_jax import read_jsonl
 
 
 def _run(path, n=40, window=2):
@@ -32,8 +33,8 @@ def _run(path, n=40, window=2):
 
 def test_spreads_and_the_metric_that_leads(tmp_path):
     run, lead = _run(tmp_path / "run")
-    evals = eval_swings._jsonl(run / "eval.jsonl")
-    rows = eval_swings._jsonl(run / "metrics.jsonl")
+    evals = read_jsonl(run / "eval.jsonl")
+    rows = read_jsonl(run / "metrics.jsonl")
     r = eval_swings.swings(evals, rows, seed=0, start=0, window=2, shuffles=200)
     assert r["evaluations"] == 40 and r["changes"] == 39 and r["episodes_per_eval"] == 2
     assert r["spread_within"] == pytest.approx(1.0)
@@ -50,8 +51,8 @@ def test_spreads_and_the_metric_that_leads(tmp_path):
 
 def test_from_cuts_early_evaluations_and_too_few_is_an_error(tmp_path):
     run, _ = _run(tmp_path / "run")
-    evals = eval_swings._jsonl(run / "eval.jsonl")
-    rows = eval_swings._jsonl(run / "metrics.jsonl")
+    evals = read_jsonl(run / "eval.jsonl")
+    rows = read_jsonl(run / "metrics.jsonl")
     assert eval_swings.swings(evals, rows, start=100 * 2 * 31, window=2, shuffles=10)["evaluations"] == 10
     with pytest.raises(ValueError, match="need at least 4"):
         eval_swings.swings(evals, rows, start=100 * 2 * 38)
@@ -60,6 +61,8 @@ def test_from_cuts_early_evaluations_and_too_few_is_an_error(tmp_path):
 def test_main_writes_json_and_rejects_bad_input(tmp_path, capsys):
     run, _ = _run(tmp_path / "run")
     out = tmp_path / "o" / "swings.json"
+    with open(run / "eval.jsonl", "a") as f:         # a running run: its last line half written
+        f.write('{"iteration": 82, "env_st')
     assert eval_swings.main([str(run), "FROM=0", "WINDOW=2", "SHUFFLES=20", f"JSON={out}"]) == 0
     data = json.loads(out.read_text())
     assert [d["seed"] for d in data] == [0, 1]

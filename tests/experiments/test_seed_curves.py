@@ -53,3 +53,12 @@ def test_seed_groups_of_one_method_keep_their_own_numbers(tmp_path):
     assert seed_curves.main([str(a), str(b), f"OUT={out}", "EVERY=2"]) == 0
     data = json.loads(out.with_name("groups.png.json").read_text())
     assert set(data) == {"terran_5_vs_5 imap RM_WARMUP=1 SEED=0", "terran_5_vs_5 imap RM_WARMUP=1 SEED=3"}
+    # the same seed group from two OUTs: both kept, the second under its run dir
+    c = _run(tmp_path / "c", "imap", True)
+    with open(c / "metrics.jsonl", "a") as f:       # a running run: its last line half written
+        f.write('{"iteration": 7, "env_')
+    assert seed_curves.main([str(a), str(b), str(c), f"OUT={out}", "EVERY=2"]) == 0
+    data = json.loads(out.with_name("groups.png.json").read_text())
+    assert set(data) == {"terran_5_vs_5 imap RM_WARMUP=1 SEED=0", "terran_5_vs_5 imap RM_WARMUP=1 SEED=3",
+                         f"terran_5_vs_5 imap RM_WARMUP=1 SEED=0 ({c})"}
+    assert data[f"terran_5_vs_5 imap RM_WARMUP=1 SEED=0 ({c})"]["ppo/entropy"]["env_steps"] == [200, 400, 600]

@@ -48,3 +48,13 @@ def test_labels_command_reads_a_run_dir(tmp_path, capsys):
     assert cli.main(["labels", f"RUN={tmp_path / 'missing'}"]) == 2
     assert "not found" in capsys.readouterr().err
     assert cli.main(["labels"]) == 2
+
+
+def test_read_jsonl_drops_a_torn_last_line_and_names_a_bad_one(tmp_path):
+    path = tmp_path / host.METRICS_FILE
+    path.write_text('{"iteration": 1}\n\n{"iteration": 2}\n{"iter')
+    assert host.read_jsonl(path) == [{"iteration": 1}, {"iteration": 2}]
+    assert host._read_rows(path, upto=1) == [{"iteration": 1}]
+    path.write_text('{"iteration": 1}\n{"iter\n{"iteration": 3}\n')
+    with pytest.raises(ValueError, match="line 2 is not JSON"):
+        host.read_jsonl(path)
