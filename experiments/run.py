@@ -240,15 +240,11 @@ class EvalLog:
         """Read the curve back: the lines with iteration <= `upto` (a torn last line is dropped;
         the file is rewritten with them) and the best actors (`actor_like()`: the actor pytree,
         seed axis first, whose structure the best file's arrays fill)."""
+        from imap_jax import read_jsonl
+
         self.points, self.best = [], {}
         if self.path.exists():
-            for line in self.path.read_text().splitlines():
-                try:
-                    point = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if point["iteration"] <= upto:
-                    self.points.append(point)
+            self.points = [point for point in read_jsonl(self.path) if point["iteration"] <= upto]
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text("".join(json.dumps(p) + "\n" for p in self.points))
         tmp.replace(self.path)
@@ -301,7 +297,7 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
     import imap_jax
     from imap_jax import (
         CKPT_DIR, METRICS_FILE, RETURN_KEY, Checkpointer, Trainer, config_of, load_checkpoint, make_evaluator,
-        parse_overrides,
+        parse_overrides, read_jsonl,
     )
 
     config = parse_overrides([f"ENV={task}", *overrides])
@@ -335,7 +331,7 @@ def train_entry(task: str, label: str, overrides: Sequence[str], run_dir: Path,
     else:
         log.clear()
     summary = imap_jax.run(config, run_dir, progress=True, resume=resume, on_chunk=on_chunk)
-    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
+    rows = read_jsonl(run_dir / METRICS_FILE)
     train_steps = [r["env_steps"] for r in rows]
     train_curve = np.array([[np.nan if v is None else v for v in r[RETURN_KEY + "_per_seed"]]
                             for r in rows]).T

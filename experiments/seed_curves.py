@@ -7,8 +7,9 @@ Each run dir is a trainer run (`metrics.jsonl`, `config.json`). A key is drawn p
 (dashed). Points are averaged over EVERY iterations. Runs of one method share a colour; the run
 dirs of one method's seed groups (`SEED_GROUP=`) are kept apart in the numbers as `<label>
 SEED=<s>` (the same group from two OUTs: the second also names its run dir). A running run can
-be drawn: its torn last line is dropped (`imap_jax.read_jsonl`). Beside the figure, `<png>.json` holds the plotted values, so a number quoted from the
-figure can be read back. The keys named in LOG= get a log y axis.
+be drawn: its torn last line is dropped (`imap_jax.read_jsonl`). Beside the figure, `<png>.json`
+holds the plotted values, so a number quoted from the figure can be read back. The keys named in
+LOG= get a log y axis.
 """
 from __future__ import annotations
 
@@ -64,6 +65,8 @@ def label_of(cfg: Dict) -> str:
 
 def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS, every: int = 10,
          log: Sequence[str] = ()) -> Path:
+    from imap_jax import CONFIG_FILE
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -71,7 +74,7 @@ def plot(run_dirs: Sequence[Path], out: Path, keys: Sequence[str] = DEFAULT_KEYS
 
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
     data: Dict[str, Dict[str, Dict]] = {}
-    cfgs = [json.loads((d / "config.json").read_text()) for d in run_dirs]
+    cfgs = [json.loads((d / CONFIG_FILE).read_text()) for d in run_dirs]
     labels = [label_of(cfg) for cfg in cfgs]
     colours = {lab: i for i, lab in enumerate(dict.fromkeys(labels))}   # one colour per method
     in_legend = set()

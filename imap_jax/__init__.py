@@ -25,8 +25,8 @@ API = {
     "Trainer": "train", "TrainState": "train", "make_train": "train", "RETURN_KEY": "train",
     # the host side: training, run folders, evaluation, trained policies
     "run": "host", "Runner": "host", "CONFIG_FILE": "checkpoint", "METRICS_FILE": "checkpoint",
-    "CKPT_DIR": "checkpoint", "Checkpointer": "checkpoint", "config_of": "checkpoint",
-    "read_jsonl": "checkpoint", "load_checkpoint": "evaluate", "make_evaluator": "evaluate", "WON_KEY": "evaluate", "EVAL_FILE": "evaluate",
+    "CKPT_DIR": "checkpoint", "Checkpointer": "checkpoint", "config_of": "checkpoint", "read_jsonl": "checkpoint",
+    "load_checkpoint": "evaluate", "make_evaluator": "evaluate", "WON_KEY": "evaluate", "EVAL_FILE": "evaluate",
     "load_policy": "policy",
 }
 __all__ = sorted(API)
